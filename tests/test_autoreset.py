@@ -1,0 +1,89 @@
+"""Autoreset handling on a tiny env whose episode ends are known."""
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import ppo_counts as pc
+
+
+class TinyEnv(gym.Env):
+    """obs[0, 0, 0] = steps taken in the episode; ends after `length` steps, by a terminal
+    (terminate=True) or a truncation."""
+
+    def __init__(self, length, terminate):
+        self.length, self.terminate = length, terminate
+        self.observation_space = gym.spaces.Box(0, 255, (7, 7, 3), np.uint8)
+        self.action_space = gym.spaces.Discrete(7)
+
+    def _obs(self):
+        obs = np.zeros((7, 7, 3), np.uint8)
+        obs[0, 0, 0] = self.t
+        return obs
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return self._obs(), {}
+
+    def step(self, action):
+        self.t += 1
+        end = self.t == self.length
+        return self._obs(), 0.0, end and self.terminate, end and not self.terminate, {}
+
+
+def tiny_env_fn(env_id, idx, args, run_dir):
+    # env 0, 2, ...: terminal after 5 steps; env 1, 3, ...: truncated after 7
+    return lambda: gym.wrappers.RecordEpisodeStatistics(TinyEnv(5, True) if idx % 2 == 0 else TinyEnv(7, False))
+
+
+@pytest.mark.parametrize("workers", [0, 1])
+def test_split_autoreset_gives_real_last_obs(workers, monkeypatch, tmp_path):
+    monkeypatch.setattr(pc, "make_env", tiny_env_fn)
+    args = pc.Args(num_envs=2, env_workers=workers)
+    envs = pc.make_envs(args, str(tmp_path))
+    assert isinstance(envs, pc.GroupedVectorEnv) == (workers > 0)
+    obs, _ = envs.reset(seed=[0, 1])
+    ends = []
+    for t in range(1, 15):
+        obs, _, term, trunc, infos = envs.step(np.zeros(2, np.int64))
+        real, final_infos, done = pc.split_autoreset(obs, term, trunc, infos)
+        for i in np.flatnonzero(done):
+            ends.append((t, i, bool(term[i]), bool(trunc[i])))
+            assert real[i, 0, 0, 0] == (5 if i == 0 else 7)  # the real last observation
+            assert obs[i, 0, 0, 0] == 0  # the reset observation of the next episode
+            assert final_infos[i]["episode"]["l"] == (5 if i == 0 else 7)
+        for i in np.flatnonzero(~done):
+            assert real[i, 0, 0, 0] == obs[i, 0, 0, 0] and final_infos[i] is None
+    envs.close()
+    assert ends == [(5, 0, True, False), (7, 1, False, True), (10, 0, True, False), (14, 1, False, True)]
+
+
+def test_training_loop_counts_real_obs_and_bootstraps_truncations_only(monkeypatch, tmp_path):
+    monkeypatch.setattr(pc, "make_env", tiny_env_fn)
+    monkeypatch.chdir(tmp_path)
+    seen = {}
+    real_gae = pc.compute_gae
+
+    def spy_gae(rewards, values, dones, bootstrap, next_value, gamma, gae_lambda):
+        seen.update(values=values.copy(), dones=dones.copy(), bootstrap=bootstrap.copy())
+        return real_gae(rewards, values, dones, bootstrap, next_value, gamma, gae_lambda)
+
+    monkeypatch.setattr(pc, "compute_gae", spy_gae)
+    args = pc.Args(env_id="MiniGrid-Empty-5x5-v0", num_envs=2, num_steps=16, minibatch_size=32,
+                   total_timesteps=32, run_name="tiny", env_workers=1, progress_interval=1000.0)
+    summary = pc.train(args)
+    # env 0 ends at steps 5, 10, 15 (terminal); env 1 at 7, 14 (truncation)
+    assert summary["episodes"] == 5
+    expected_dones = np.zeros((16, 2))
+    expected_dones[[4, 9, 14], 0] = 1
+    expected_dones[[6, 13], 1] = 1
+    assert (seen["dones"] == expected_dones).all()
+    b = seen["bootstrap"]
+    assert (b[:, 0] == 0).all()  # true terminals are never bootstrapped
+    nonzero = np.flatnonzero(b[:, 1])
+    assert list(nonzero) == [6, 13]
+    # both truncations bootstrap from V(obs t=7), not from V(reset obs) stored at the next step
+    assert b[6, 1] == pytest.approx(b[13, 1])
+    assert b[6, 1] != pytest.approx(seen["values"][7, 1])
+    # counted states are the real next observations 1..7; the reset obs (0) is never a next state
+    assert summary["unique_states"] == 7

@@ -1,0 +1,51 @@
+"""The blocks marked `# [shared:NAME]` ... `# [/shared:NAME]` must be identical in every script
+that has them, so that `diff ppo_counts.py ppo_X.py` shows only the algorithm."""
+import glob
+import os
+import re
+
+import pytest
+
+from conftest import ROOT
+
+MINIGRID_BLOCKS = {"env", "checks", "networks", "ppo", "logging"}
+SCRIPTS = sorted(glob.glob(os.path.join(ROOT, "ppo_*.py")))
+MINIGRID_SCRIPTS = [s for s in SCRIPTS if "hetero" not in os.path.basename(s)]
+
+
+def blocks(path):
+    text = open(path).read()
+    found = {}
+    for m in re.finditer(r"^# \[shared:(\w+)\][^\n]*\n(.*?)^# \[/shared:\1\]", text, re.S | re.M):
+        assert m.group(1) not in found, f"{path}: block {m.group(1)} twice"
+        found[m.group(1)] = m.group(2)
+    opened = set(re.findall(r"^# \[shared:(\w+)\]", text, re.M))
+    assert opened == set(found), f"{path}: unclosed shared blocks {opened - set(found)}"
+    return found
+
+
+def test_the_template_exists():
+    assert os.path.join(ROOT, "ppo_counts.py") in SCRIPTS
+
+
+@pytest.mark.parametrize("path", MINIGRID_SCRIPTS, ids=os.path.basename)
+def test_minigrid_scripts_have_every_shared_block(path):
+    assert set(blocks(path)) >= MINIGRID_BLOCKS
+
+
+@pytest.mark.parametrize("path", SCRIPTS, ids=os.path.basename)
+def test_shared_blocks_match_the_template(path):
+    template = blocks(os.path.join(ROOT, "ppo_counts.py"))
+    for name, body in blocks(path).items():
+        assert name in template, f"{os.path.basename(path)} has a shared block '{name}' the template lacks"
+        assert body == template[name], f"{os.path.basename(path)}: shared block '{name}' drifted from ppo_counts.py"
+
+
+def test_scripts_import_no_repo_module():
+    local = {os.path.splitext(os.path.basename(p))[0] for p in glob.glob(os.path.join(ROOT, "*.py"))}
+    local |= {d for d in os.listdir(ROOT) if os.path.isdir(os.path.join(ROOT, d)) and not d.startswith(".")}
+    for path in SCRIPTS:
+        for line in open(path):
+            m = re.match(r"\s*(?:from|import)\s+([\w.]+)", line)
+            if m:
+                assert m.group(1).split(".")[0] not in local, f"{path}: {line.strip()}"
