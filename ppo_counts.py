@@ -83,7 +83,7 @@ class Args:
     cuda: bool = True
     """if toggled, cuda is used when a GPU is available"""
     torch_threads: int = 2
-X
+    """torch threads in the update (0 = torch's default); the rollout leaves one core per env worker"""
     env_workers: int = 1
     """extra processes that step a share of the envs (0 = all here, gymnasium's SyncVectorEnv)"""
     track: bool = False
