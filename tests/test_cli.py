@@ -187,3 +187,11 @@ def test_track_with_wandb_offline(tmp_path, monkeypatch):
     wandb_dir = tmp_path / "runs" / "w" / "wandb"
     assert wandb_dir.is_dir()
     assert any(p.name.startswith("offline-run") for p in wandb_dir.iterdir())
+
+
+def test_capture_video_records_env_0(tmp_path, monkeypatch):
+    pytest.importorskip("moviepy")  # optional: the script says so in one line when it is missing
+    monkeypatch.chdir(tmp_path)
+    run_main(SMALL + ["--run-name", "v", "--capture-video"])
+    videos = list((tmp_path / "runs" / "v" / "videos").glob("*.mp4"))
+    assert videos and all(v.stat().st_size > 0 for v in videos)
