@@ -545,10 +545,6 @@ class CountBonus:
                 self.episodic[i].clear()
         return r
 
-    def reset_episodes(self):
-        for ep in self.episodic:
-            ep.clear()
-
 
 def parametric_beta(t, F, K, A, B):
     """Eq. 4.7: a sigmoid decay from ~K at t=0 to ~A at t=F; B sets how smooth it is."""
