@@ -57,6 +57,7 @@ import random
 import signal
 import sys
 import time
+import zlib
 from collections import deque
 from dataclasses import asdict, dataclass
 from typing import Annotated, Literal, Optional
@@ -116,6 +117,8 @@ class Args:
     """the number of steps per env in each rollout"""
     optimal_return: Optional[float] = None
     """100-episode mean extrinsic return that counts as optimal (default: the thesis's value)"""
+    num_levels: int = 0
+    """train on K fixed levels: every reset draws one of K level seeds (0 = a new level each episode)"""
 
     # PPO
     learning_rate: float = 1e-4
@@ -214,6 +217,41 @@ class FullStateKey(gym.Wrapper):
         return obs, reward, terminated, truncated, info
 
 
+class FixedLevels(gym.Wrapper):
+    """--num-levels K: every reset regenerates one of K fixed levels (thesis Fig. 5.10).
+
+    A seeded reset (the vector env's first one) seeds the draw; the autoresets that follow draw
+    the next level from it, so each env walks its own reproducible sequence over the K levels.
+    """
+
+    def __init__(self, env, level_seeds):
+        super().__init__(env)
+        self.level_seeds = [int(s) for s in level_seeds]
+        self.draw = np.random.default_rng(0)
+
+    def reset(self, *, seed=None, options=None):
+        if seed is not None:
+            self.draw = np.random.default_rng(seed)
+        return self.env.reset(seed=self.level_seeds[self.draw.integers(len(self.level_seeds))], options=options)
+
+
+def level_seeds(seed, num_levels):
+    """The K level seeds of a run: drawn from the run's seed, so other seeds get other levels."""
+    return np.random.SeedSequence(seed).generate_state(num_levels).tolist()
+
+
+class LevelId(gym.Wrapper):
+    """Adds info["level"] at every reset: a CRC32 of the initial grid and agent pose, the same for
+    the same level whatever seed produced it (used to measure a buffer's diversity of levels)."""
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        env = self.env.unwrapped
+        pose = np.array([*env.agent_pos, env.agent_dir], dtype=np.uint8).tobytes()
+        info["level"] = zlib.crc32(env.grid.encode().tobytes() + pose)
+        return obs, info
+
+
 def make_env(env_id, idx, args, run_dir):
     def thunk():
         if args.capture_video and idx == 0:
@@ -221,6 +259,9 @@ def make_env(env_id, idx, args, run_dir):
             env = gym.wrappers.RecordVideo(env, os.path.join(run_dir, "videos"), disable_logger=True)
         else:
             env = gym.make(env_id)
+        if args.num_levels > 0:
+            env = FixedLevels(env, level_seeds(args.seed, args.num_levels))
+        env = LevelId(env)
         env = ImgObsWrapper(env)  # the 7x7x3 egocentric view as raw integer codes
         if args.count_key == "grid":
             env = FullStateKey(env)
@@ -391,7 +432,7 @@ def check_common_args(args):
         if not getattr(args, name) > 0:
             raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     for name in ("ent_coef", "vf_coef", "clip_coef", "max_grad_norm", "beta", "eval_episodes",
-                 "torch_threads", "env_workers"):
+                 "torch_threads", "env_workers", "num_levels"):
         if getattr(args, name) < 0:
             raise ConfigError(f"--{name.replace('_', '-')} must not be negative, got {getattr(args, name)}")
     for name in ("gamma", "gae_lambda"):
@@ -800,7 +841,7 @@ class StopFlag:
 def evaluate(agent, args, run_dir, device, extra_fn, n_episodes):
     """Runs the final (stochastic) policy on new levels until n_episodes have finished."""
     n = min(args.num_envs, n_episodes)
-    envs = make_envs(args, run_dir, num_envs=n, capture_video=False)
+    envs = make_envs(_replace(args, num_levels=0), run_dir, num_envs=n, capture_video=False)
     obs, _ = envs.reset(seed=env_seeds(args.seed + 1_000_000, n))
     returns, lengths = [], []
     while len(returns) < n_episodes:
@@ -825,7 +866,7 @@ def train(args):
     # Setup ----------------------------------------------------------------------------------
     ckpt = torch.load(args.resume, weights_only=False) if args.resume else None
     if ckpt is not None:
-        for key in ("env_id", "num_envs", "num_steps", "network", "beta_schedule", "episodic_scaling", "count_key"):
+        for key in ("env_id", "num_envs", "num_steps", "network", "beta_schedule", "episodic_scaling", "count_key", "num_levels"):
             if ckpt["args"][key] != getattr(args, key):
                 raise ConfigError(f"--resume: the checkpoint has {key}={ckpt['args'][key]!r}, this run {getattr(args, key)!r}")
         run_dir = os.path.dirname(os.path.abspath(args.resume))
