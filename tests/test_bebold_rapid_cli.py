@@ -1,0 +1,170 @@
+"""ppo_bebold.py and ppo_rapid_bebold.py as a user runs them: bad input, smoke runs, BC schedules,
+level reseeding, determinism and resume."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import ppo_bebold as pb
+import ppo_rapid_bebold as pr
+
+SMALL = ["--env", "MiniGrid-Empty-5x5-v0", "--num-envs", "4", "--num-steps", "32", "--minibatch-size", "64",
+         "--total-timesteps", "512", "--progress-interval", "1000"]
+
+
+def read_jsonl(path):
+    with open(path) as f:
+        return [json.loads(line) for line in f]
+
+
+def run_main(module, argv):
+    try:
+        return module.main(argv)
+    except SystemExit as e:
+        return e.code
+
+
+@pytest.mark.parametrize("module, argv, message", [
+    (pb, ["--env", "MiniGrid-KeyCorridorS4R4-v1"], "did you mean"),
+    (pb, ["--num-levels", "-1"], "--num-levels must not be negative"),
+    (pb, ["--num-envs", "3"], "not divisible by --minibatch-size"),
+    (pr, ["--env", "MiniGrid-MultiRoom-N7-S9-v0"], "did you mean"),
+    (pr, ["--bc-ratio", "4-1"], "--bc-ratio must look like 4:1"),
+    (pr, ["--w1", "-0.1"], "--w1 must not be negative"),
+    (pr, ["--buffer-size", "0"], "--buffer-size must be positive"),
+    (pr, ["--bc-updates-per-episode", "0"], "--bc-updates-per-episode must be positive"),
+])
+def test_bad_input_is_one_line_before_any_work(module, argv, message, capsys, monkeypatch):
+    built = []
+    monkeypatch.setattr(module, "make_envs", lambda *a, **k: built.append(1))
+    assert run_main(module, argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
+    assert not built
+
+
+def test_bebold_smoke_run(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    summary = run_main(pb, SMALL + ["--run-name", "b", "--eval-episodes", "2"])
+    rows = read_jsonl(tmp_path / "runs" / "b" / "metrics.jsonl")
+    assert [r["global_step"] for r in rows[:4]] == [128, 256, 384, 512]
+    assert rows[0]["charts/beta"] == pytest.approx(0.005)
+    assert rows[0]["charts/intrinsic_reward"] > 0  # the frontier bonus is paid on a fresh run
+    assert rows[-1]["eval/episodes"] == 2
+    assert summary["global_step"] == 512 and summary["unique_states"] > 0
+
+
+@pytest.mark.parametrize("extra", [
+    ["--episodic-scaling", "none", "--network", "default"],
+    ["--beta-schedule", "adaptive", "--count-key", "grid", "--env-workers", "0"],
+    ["--beta-schedule", "ngu", "--num-levels", "3"],
+])
+def test_bebold_options_run(extra, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert run_main(pb, SMALL + extra + ["--run-name", "o"])["global_step"] == 512
+
+
+def test_rapid_smoke_run_logs_the_diagnostics(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    summary = run_main(pr, SMALL + ["--run-name", "r", "--bc-batch-size", "16", "--buffer-size", "200"])
+    rows = read_jsonl(tmp_path / "runs" / "r" / "metrics.jsonl")
+    for key in ("rapid/w0_S_ext", "rapid/w1_S_local", "rapid/w2_S_global", "rapid/xi", "rapid/levels",
+                "rapid/top_level_share", "charts/discounted_return_ext", "charts/discounted_return_int",
+                "losses/bc_loss"):
+        assert key in rows[-1], key
+    assert all(r["rapid/buffer_size"] <= 200 for r in rows)
+    assert 0 < rows[-1]["rapid/w1_S_local"] <= 0.1  # S_local is at most 1
+    assert summary["global_step"] == 512
+
+
+def test_rapid_episode_schedule_runs_five_bc_steps_per_finished_episode(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    run_main(pr, SMALL + ["--run-name", "e", "--bc-batch-size", "8"])
+    rows = read_jsonl(tmp_path / "runs" / "e" / "metrics.jsonl")
+    finished = np.diff([0] + [r["charts/episodes"] for r in rows])
+    assert finished.sum() > 0
+    for r, n in zip(rows, finished):
+        if r["rapid/buffer_size"] >= 8:
+            assert r["rapid/offpolicy_updates"] == n
+        assert r["rapid/bc_steps"] == 5 * r["rapid/offpolicy_updates"]
+    assert rows[-1]["rapid/xi"] == pytest.approx(sum(r["rapid/offpolicy_updates"] for r in rows) / len(rows))
+
+
+def test_rapid_ratio_schedule(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    run_main(pr, SMALL + ["--run-name", "q", "--bc-batch-size", "8", "--bc-schedule", "ratio", "--bc-ratio", "2:1",
+                          "--bc-updates-per-episode", "3", "--total-timesteps", "768"])
+    rows = read_jsonl(tmp_path / "runs" / "q" / "metrics.jsonl")
+    assert [r["rapid/offpolicy_updates"] for r in rows] == [0, 1, 0, 1, 0, 1]
+    assert [r["rapid/bc_steps"] for r in rows] == [0, 3, 0, 3, 0, 3]
+    assert rows[-1]["rapid/xi"] == pytest.approx(0.5)
+
+
+@pytest.mark.parametrize("module", [pb, pr])
+def test_num_levels_reseeds_every_reset_from_k_levels(module, tmp_path):
+    args = module.Args(env_id="MiniGrid-MultiRoom-N7-S4-v0", num_envs=3, num_levels=4, env_workers=1)
+    envs = module.make_envs(args, str(tmp_path))
+    _, info = envs.reset(seed=module.env_seeds(args.seed, 3))
+    seen = set(info["level"].tolist())
+    resets = 0
+    for _ in range(1500):
+        _, _, term, trunc, info = envs.step(envs.action_space.sample())
+        if "level" in info:
+            seen |= set(info["level"][info["_level"]].tolist())
+            resets += int(info["_level"].sum())
+    envs.close()
+    assert resets >= 20  # MultiRoom-N7-S4 episodes last at most 140 steps
+    assert seen == set(pr.level_hashes(args))  # exactly the K fixed levels, every one of them
+    assert len(seen) == 4
+    other = pr.level_hashes(pr.Args(env_id=args.env_id, num_levels=4, seed=2))
+    assert not set(other) & seen  # another seed, other levels
+
+
+def test_without_num_levels_every_episode_is_a_new_level(tmp_path):
+    args = pr.Args(env_id="MiniGrid-MultiRoom-N7-S4-v0", num_envs=2, env_workers=0)
+    envs = pr.make_envs(args, str(tmp_path))
+    _, info = envs.reset(seed=pr.env_seeds(1, 2))
+    levels = list(info["level"])
+    for _ in range(600):
+        _, _, _, _, info = envs.step(envs.action_space.sample())
+        if "level" in info:
+            levels += list(info["level"][info["_level"]])
+    envs.close()
+    assert len(levels) > 8 and len(set(levels)) == len(levels)
+
+
+def test_rapid_logs_the_share_of_each_fixed_level(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    # Empty-5x5 has one layout only: MultiRoom-N2-S4 has a different one per seed
+    run_main(pr, SMALL[2:] + ["--env", "MiniGrid-MultiRoom-N2-S4-v0", "--run-name", "l", "--num-levels", "2",
+                              "--bc-batch-size", "8"])
+    last = read_jsonl(tmp_path / "runs" / "l" / "metrics.jsonl")[-1]
+    shares = [last["rapid/level_share/0"], last["rapid/level_share/1"]]
+    assert sum(shares) == pytest.approx(1.0)
+    assert last["rapid/levels"] <= 2
+
+
+def test_rapid_same_seed_gives_identical_metrics(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    for name, seed in (("a", "3"), ("b", "3"), ("c", "4")):
+        run_main(pr, SMALL + ["--run-name", name, "--seed", seed, "--bc-batch-size", "8"])
+    a, b, c = ((tmp_path / "runs" / n / "metrics.jsonl").read_bytes() for n in "abc")
+    assert a == b and a != c
+
+
+def test_rapid_resume_carries_the_buffer_on(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    first = SMALL[:-4] + ["--save-model", "--checkpoint-interval", "2", "--run-name", "r", "--bc-batch-size", "8",
+                          "--progress-interval", "1000"]
+    run_main(pr, first + ["--total-timesteps", "256"])
+    path = tmp_path / "runs" / "r" / "checkpoint.pt"
+    ckpt = torch.load(path, weights_only=False)
+    n_episodes = ckpt["buffer"]["next_episode"]
+    assert n_episodes > 0 and len(ckpt["buffer"]["actions"]) > 0
+    assert len(ckpt["bc_optimizer"]["state"]) > 0
+    run_main(pr, first + ["--total-timesteps", "512", "--resume", str(path)])
+    after = torch.load(path, weights_only=False)
+    assert after["update"] == 4 and after["buffer"]["next_episode"] > n_episodes
+    assert after["offpolicy_total"] >= ckpt["offpolicy_total"]
+    assert run_main(pr, first + ["--total-timesteps", "768", "--resume", str(path), "--im", "counts"]) == 2

@@ -1,0 +1,122 @@
+"""RAPID's episode scores (Eq. 5.1), the ranking buffer and the BC schedules, by hand."""
+import math
+
+import numpy as np
+import pytest
+
+import ppo_rapid_bebold as pr
+
+
+def obs(*codes):
+    """Fake 1x1x1 observations from small integers."""
+    return np.array(codes, dtype=np.uint8).reshape(-1, 1, 1, 1)
+
+
+def test_scores_of_a_hand_made_episode():
+    buf = pr.RankingBuffer(100, (1, 1, 1), (1.0, 0.1, 0.001))
+    buf.add(obs(7, 8, 7, 9), [0, 1, 2, 3], ext_return=0.5)
+    (s_ext, s_local, s_global), = buf.episode_score_parts().values()
+    assert s_ext == 0.5
+    assert s_local == pytest.approx(3 / 4)  # 3 distinct observations in 4 steps
+    # N: 7 twice, 8 and 9 once
+    assert s_global == pytest.approx((1 / math.sqrt(2) + 1 + 1 / math.sqrt(2) + 1) / 4)
+
+
+def test_global_score_is_recomputed_when_counts_change():
+    buf = pr.RankingBuffer(100, (1, 1, 1), (1.0, 0.1, 0.001))
+    buf.add(obs(7, 8, 7, 9), [0, 0, 0, 0], ext_return=0.0)
+    buf.add(obs(7, 7), [1, 1], ext_return=0.0)
+    parts = buf.episode_score_parts()
+    # N(7) = 4 now: the first episode's S_global drops
+    assert parts[0][2] == pytest.approx((0.5 + 1 + 0.5 + 1) / 4)
+    assert parts[1][1] == pytest.approx(0.5) and parts[1][2] == pytest.approx(0.5)
+
+
+def test_ranking_keeps_the_best_transitions_and_cuts_an_episode():
+    buf = pr.RankingBuffer(5, (1, 1, 1), (1.0, 0.1, 0.001))
+    buf.add(obs(1, 2, 3, 4), [10, 11, 12, 13], ext_return=0.0)  # episode 0
+    buf.add(obs(5, 6, 7), [20, 21, 22], ext_return=1.0)  # episode 1: better
+    buf.rank()
+    assert len(buf) == 5
+    # all of episode 1 and the first two rows of episode 0 (ties keep the older rows), in age order
+    assert buf.actions.tolist() == [10, 11, 20, 21, 22]
+    assert buf.obs[:, 0, 0, 0].tolist() == [1, 2, 5, 6, 7]
+    buf.add(obs(8, 9, 10, 11, 12), [30, 31, 32, 33, 34], ext_return=2.0)
+    buf.rank()
+    assert buf.actions.tolist() == [30, 31, 32, 33, 34]
+    assert set(buf.episodes) == {2}  # evicted episodes are forgotten
+
+
+def test_weights_order_the_scores():
+    # with w0 = 0, the episode with more distinct observations wins despite its lower return
+    buf = pr.RankingBuffer(2, (1, 1, 1), (0.0, 0.1, 0.0))
+    buf.add(obs(1, 1), [0, 0], ext_return=1.0)
+    buf.add(obs(2, 3), [1, 1], ext_return=0.0)
+    buf.rank()
+    assert buf.actions.tolist() == [1, 1]
+
+
+def test_diagnostics_are_the_mean_weighted_scores_and_level_shares():
+    buf = pr.RankingBuffer(10, (1, 1, 1), (1.0, 0.1, 0.001))
+    buf.add(obs(1, 2), [0, 0], ext_return=1.0, level=111)
+    buf.add(obs(3, 3, 3, 4), [0, 0, 0, 0], ext_return=0.0, level=222)
+    buf.rank()
+    d = buf.diagnostics({111: 0, 222: 1, 333: 2})
+    assert d["rapid/w0_S_ext"] == pytest.approx((2 * 1.0 + 4 * 0.0) / 6)
+    assert d["rapid/w1_S_local"] == pytest.approx(0.1 * (2 * 1.0 + 4 * 0.5) / 6)
+    g2 = (3 / math.sqrt(3) + 1) / 4
+    assert d["rapid/w2_S_global"] == pytest.approx(0.001 * (2 * 1.0 + 4 * g2) / 6)
+    assert d["rapid/levels"] == 2 and d["rapid/top_level_share"] == pytest.approx(4 / 6)
+    assert [d[f"rapid/level_share/{j}"] for j in range(3)] == pytest.approx([2 / 6, 4 / 6, 0.0])
+
+
+def test_buffer_state_round_trips():
+    buf = pr.RankingBuffer(4, (1, 1, 1), (1.0, 0.1, 0.001))
+    buf.add(obs(1, 2, 3), [0, 1, 2], ext_return=0.3)
+    buf.rank()
+    other = pr.RankingBuffer(4, (1, 1, 1), (1.0, 0.1, 0.001))
+    other.load_state_dict(buf.state_dict())
+    assert other.actions.tolist() == [0, 1, 2] and other.episode_score_parts() == buf.episode_score_parts()
+
+
+def test_episode_schedule_is_one_off_policy_update_per_finished_episode():
+    s = pr.BCSchedule("episode")
+    assert [s(n) for n in (0, 3, 14)] == [0, 3, 14]
+
+
+@pytest.mark.parametrize("ratio, expected", [
+    ("1:1", [1] * 8),
+    ("4:1", [0, 0, 0, 1, 0, 0, 0, 1]),
+    ("1:3", [3] * 8),
+    ("10:1", [0] * 8),
+    ("3:2", [0, 1, 1, 0, 1, 1, 0, 1]),
+])
+def test_ratio_schedule(ratio, expected):
+    s = pr.BCSchedule("ratio", ratio)
+    assert [s(99) for _ in range(8)] == expected  # finished episodes do not matter here
+
+
+def test_ten_to_one_over_twenty_updates():
+    s = pr.BCSchedule("ratio", "10:1")
+    assert sum(s(0) for _ in range(20)) == 2
+
+
+@pytest.mark.parametrize("text", ["4-1", "0:1", "1:0", "a:b", "1:2:3"])
+def test_bad_ratio(text):
+    with pytest.raises(pr.ConfigError, match="--bc-ratio"):
+        pr.parse_ratio(text)
+
+
+def test_bc_update_lowers_the_cross_entropy_on_the_buffer():
+    import torch
+
+    torch.manual_seed(0)
+    np.random.seed(0)
+    agent = pr.Agent((7, 7, 3), 7, "lightweight")
+    opt = torch.optim.Adam(agent.parameters(), lr=1e-3)
+    buf = pr.RankingBuffer(100, (7, 7, 3), (1.0, 0.1, 0.001))
+    rng = np.random.default_rng(0)
+    buf.add(rng.integers(0, 10, size=(20, 7, 7, 3)), rng.integers(0, 7, size=20), ext_return=1.0)
+    buf.rank()
+    losses = [pr.bc_update(agent, opt, buf, 32, 0.5, torch.device("cpu"), ngu=False) for _ in range(100)]
+    assert losses[-1] < 0.5 * losses[0]
