@@ -590,6 +590,7 @@ class BeBoldBonus:
         return r
 
 
+# [shared:beta] ------------------------------------------------------------------------------
 def parametric_beta(t, F, K, A, B):
     """Eq. 4.7: a sigmoid decay from ~K at t=0 to ~A at t=F; B sets how smooth it is."""
     return A + (K - A) / (1.0 + np.exp(-16.0 * B * (1.0 - np.asarray(t, dtype=np.float64) / F))) ** 20
@@ -630,6 +631,9 @@ def combine_rewards(r_ext, r_int, beta, divide_by_one_plus_beta=False):
     """Eq. 2.25, r = r_ext + beta r_int; optionally divided by (1 + beta) as the thesis's code."""
     r = r_ext + beta * r_int
     return r / (1.0 + beta) if divide_by_one_plus_beta else r
+
+
+# [/shared:beta] -----------------------------------------------------------------------------
 
 
 # [shared:ppo] -------------------------------------------------------------------------------

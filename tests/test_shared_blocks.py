@@ -8,9 +8,15 @@ import pytest
 
 from conftest import ROOT
 
-MINIGRID_BLOCKS = {"env", "checks", "networks", "ppo", "logging"}
+MINIGRID_BLOCKS = {"env", "checks", "networks", "beta", "ppo", "logging"}
 SCRIPTS = sorted(glob.glob(os.path.join(ROOT, "ppo_*.py")))
 MINIGRID_SCRIPTS = [s for s in SCRIPTS if "hetero" not in os.path.basename(s)]
+# Blocks shared by a family of scripts, beyond the MiniGrid ones every script has.
+FAMILY_BLOCKS = {
+    "ppo_rnd.py": {"im", "im_train"},
+    "ppo_ride.py": {"im", "im_train", "dynamics"},
+    "ppo_icm.py": {"im", "im_train", "dynamics"},
+}
 
 
 def blocks(path):
@@ -30,15 +36,31 @@ def test_the_template_exists():
 
 @pytest.mark.parametrize("path", MINIGRID_SCRIPTS, ids=os.path.basename)
 def test_minigrid_scripts_have_every_shared_block(path):
-    assert set(blocks(path)) >= MINIGRID_BLOCKS
+    expected = MINIGRID_BLOCKS | FAMILY_BLOCKS.get(os.path.basename(path), set())
+    assert set(blocks(path)) >= expected
+
+
+@pytest.mark.parametrize("name", sorted(FAMILY_BLOCKS))
+def test_the_family_scripts_exist(name):
+    assert os.path.join(ROOT, name) in SCRIPTS
 
 
 @pytest.mark.parametrize("path", SCRIPTS, ids=os.path.basename)
 def test_shared_blocks_match_the_template(path):
+    """Each block must equal the first script's (in name order) that has it; the MiniGrid
+    blocks must equal ppo_counts.py's."""
     template = blocks(os.path.join(ROOT, "ppo_counts.py"))
-    for name, body in blocks(path).items():
-        assert name in template, f"{os.path.basename(path)} has a shared block '{name}' the template lacks"
-        assert body == template[name], f"{os.path.basename(path)}: shared block '{name}' drifted from ppo_counts.py"
+    owners = {}
+    for other in [os.path.join(ROOT, "ppo_counts.py")] + SCRIPTS:
+        for name, body in blocks(other).items():
+            owners.setdefault(name, (other, body))
+    mine = blocks(path)
+    for name, body in mine.items():
+        owner, reference = owners[name]
+        assert body == reference, f"{os.path.basename(path)}: shared block '{name}' drifted from {os.path.basename(owner)}"
+        if name not in template:
+            users = [s for s in SCRIPTS if name in blocks(s)]
+            assert len(users) >= 2, f"block '{name}' is marked shared but only {os.path.basename(path)} has it"
 
 
 def test_scripts_import_no_repo_module():

@@ -1,0 +1,114 @@
+"""ppo_rnd.py, ppo_ride.py and ppo_icm.py as a user runs them: bad input, smoke runs, options,
+determinism and resume."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import ppo_icm as picm
+import ppo_ride as pride
+import ppo_rnd as prnd
+
+SMALL = ["--env", "MiniGrid-Empty-5x5-v0", "--num-envs", "4", "--num-steps", "32", "--minibatch-size", "64",
+         "--total-timesteps", "512", "--progress-interval", "1000"]
+MODULES = [prnd, pride, picm]
+
+
+def read_jsonl(path):
+    with open(path) as f:
+        return [json.loads(line) for line in f]
+
+
+def run_main(module, argv):
+    try:
+        return module.main(argv)
+    except SystemExit as e:
+        return e.code
+
+
+@pytest.mark.parametrize("module, argv, message", [
+    (prnd, ["--env", "MiniGrid-MultiRoom-N7-S5-v0"], "did you mean"),
+    (prnd, ["--obs-norm-init-steps", "-1"], "--obs-norm-init-steps must not be negative"),
+    (prnd, ["--im-learning-rate", "0"], "--im-learning-rate must be positive"),
+    (pride, ["--forward-coef", "-1"], "--forward-coef must not be negative"),
+    (pride, ["--im-epochs", "0"], "--im-epochs must be positive"),
+    (picm, ["--inverse-coef", "-0.1"], "--inverse-coef must not be negative"),
+    (picm, ["--beta", "-1"], "--beta must not be negative"),
+])
+def test_bad_input_is_one_line_before_any_work(module, argv, message, capsys, monkeypatch):
+    built = []
+    monkeypatch.setattr(module, "make_envs", lambda *a, **k: built.append(1))
+    assert run_main(module, argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
+    assert not built
+
+
+@pytest.mark.parametrize("module", MODULES, ids=lambda m: m.__name__)
+def test_smoke_run(module, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    summary = run_main(module, SMALL + ["--run-name", "s", "--eval-episodes", "2"])
+    rows = read_jsonl(tmp_path / "runs" / "s" / "metrics.jsonl")
+    assert [r["global_step"] for r in rows[:4]] == [128, 256, 384, 512]
+    assert rows[0]["charts/beta"] == pytest.approx(0.05)
+    assert rows[0]["charts/intrinsic_reward"] > 0
+    loss_key = "losses/rnd_loss" if module is prnd else "losses/forward_loss"
+    assert all(np.isfinite(r[loss_key]) for r in rows[:4])
+    assert rows[-1]["eval/episodes"] == 2
+    assert summary["global_step"] == 512 and "frames_to_optimal" in summary
+
+
+def test_default_episodic_scaling_per_method():
+    assert (prnd.Args().episodic_scaling, pride.Args().episodic_scaling, picm.Args().episodic_scaling) == (
+        "none", "ep", "none")
+    assert prnd.Args().rnd_obs_norm and prnd.Args().int_reward_norm
+
+
+@pytest.mark.parametrize("module, extra", [
+    (prnd, ["--im-network", "lightweight", "--network", "lightweight", "--episodic-scaling", "first"]),
+    (prnd, ["--no-rnd-obs-norm", "--no-int-reward-norm", "--beta-schedule", "parametric"]),
+    (pride, ["--im-network", "lightweight", "--beta-schedule", "adaptive", "--count-key", "grid", "--env-workers", "0"]),
+    (picm, ["--beta-schedule", "ngu", "--episodic-scaling", "ep", "--im-epochs", "2"]),
+])
+def test_options_run(module, extra, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    summary = run_main(module, SMALL + extra + ["--run-name", "o"])
+    rows = read_jsonl(tmp_path / "runs" / "o" / "metrics.jsonl")
+    assert summary["global_step"] == 512 and len(rows) == 4
+    if "--no-int-reward-norm" in extra:  # the bonus is the raw error
+        assert rows[0]["charts/intrinsic_reward"] == pytest.approx(rows[0]["charts/intrinsic_reward_raw"], rel=1e-5)
+
+
+def test_rnd_intrinsic_reward_is_normalised_by_default(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    run_main(prnd, SMALL + ["--run-name", "n"])
+    row = read_jsonl(tmp_path / "runs" / "n" / "metrics.jsonl")[0]
+    assert row["charts/intrinsic_reward"] != pytest.approx(row["charts/intrinsic_reward_raw"], rel=1e-3)
+
+
+@pytest.mark.parametrize("module", [prnd, pride], ids=lambda m: m.__name__)
+def test_same_seed_gives_identical_metrics(module, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    for name, seed in (("a", "5"), ("b", "5"), ("c", "6")):
+        run_main(module, SMALL + ["--run-name", name, "--seed", seed])
+    a, b, c = ((tmp_path / "runs" / n / "metrics.jsonl").read_bytes() for n in "abc")
+    assert a == b and a != c
+
+
+def test_rnd_resume_carries_the_module_and_its_statistics_on(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    first = SMALL[:-4] + ["--save-model", "--checkpoint-interval", "2", "--run-name", "r", "--progress-interval", "1000"]
+    run_main(prnd, first + ["--total-timesteps", "256"])
+    path = tmp_path / "runs" / "r" / "checkpoint.pt"
+    ckpt = torch.load(path, weights_only=False)
+    count_before = ckpt["im_extra"]["obs_rms"]["count"]
+    assert count_before > 128 * 4  # the random init steps and two rollouts
+    assert len(ckpt["im_extra"]["optimizer"]["state"]) > 0
+    run_main(prnd, first + ["--total-timesteps", "512", "--resume", str(path)])
+    after = torch.load(path, weights_only=False)
+    assert after["update"] == 4
+    assert after["im_extra"]["obs_rms"]["count"] == pytest.approx(count_before + 2 * 128)
+    assert after["im_extra"]["return_norm"]["rms"]["count"] > ckpt["im_extra"]["return_norm"]["rms"]["count"]
+    assert not torch.equal(after["im"]["predictor.net.0.weight"], ckpt["im"]["predictor.net.0.weight"])
+    assert run_main(prnd, first + ["--total-timesteps", "768", "--resume", str(path), "--im-network", "lightweight"]) == 2

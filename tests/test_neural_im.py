@@ -1,0 +1,195 @@
+"""The neural IM modules of ppo_rnd.py, ppo_ride.py and ppo_icm.py against hand computations."""
+import math
+
+import numpy as np
+import pytest
+import torch
+import torch.nn as nn
+
+import ppo_icm as picm
+import ppo_ride as pride
+import ppo_rnd as prnd
+
+OBS_SHAPE = (7, 7, 3)
+
+
+class Linear147(nn.Module):
+    """A tiny fixed network: flatten, then y = W x with W given."""
+
+    def __init__(self, weight):
+        super().__init__()
+        self.lin = nn.Linear(147, len(weight), bias=False)
+        with torch.no_grad():
+            self.lin.weight.copy_(torch.tensor(weight, dtype=torch.float32))
+
+    def forward(self, obs):
+        return self.lin(obs.flatten(1))
+
+
+def one_hot_obs(*positions, value=1.0):
+    """(B, 7, 7, 3) observations that are 0 except `value` at the given flat index."""
+    obs = torch.zeros(len(positions), *OBS_SHAPE)
+    for b, p in enumerate(positions):
+        obs.view(len(positions), -1)[b, p] = value
+    return obs
+
+
+def args_for(module, **kw):
+    return module.Args(env_id="MiniGrid-Empty-5x5-v0", num_envs=2, **kw)
+
+
+# RND --------------------------------------------------------------------------------------------
+def test_rnd_bonus_is_the_mean_squared_error_over_features():
+    im = prnd.IntrinsicModule(OBS_SHAPE, 7, args_for(prnd, rnd_obs_norm=False))
+    w_target = np.zeros((2, 147)); w_target[0, 0] = 1.0; w_target[1, 1] = 2.0
+    w_pred = np.zeros((2, 147)); w_pred[0, 0] = 3.0
+    im.target, im.predictor = Linear147(w_target), Linear147(w_pred)
+    obs = one_hot_obs(0, 1)  # s'_1 lights input 0, s'_2 lights input 1
+    obs[1] *= 3.0
+    # s'_1: target (1, 0), predictor (3, 0) -> ((3 - 1)^2 + 0) / 2 = 2
+    # s'_2: target (0, 6), predictor (0, 0) -> (0 + 6^2) / 2 = 18
+    got = im.rewards(obs, obs, torch.zeros(2, dtype=torch.long))
+    assert got.tolist() == pytest.approx([2.0, 18.0])
+
+
+def test_rnd_observation_normalisation_standardises_and_clips():
+    im = prnd.IntrinsicModule(OBS_SHAPE, 7, args_for(prnd))
+    batch = np.zeros((4,) + OBS_SHAPE)
+    batch[:, 0, 0, 0] = [1.0, 3.0, 5.0, 7.0]  # mean 4, var 5
+    batch[0, 0, 0, 1] = 100.0  # one outlier: mean 25, var 1875
+    im.obs_rms.update(batch)
+    assert im.obs_rms.mean[0, 0, 0] == pytest.approx(4.0, rel=1e-4)
+    assert im.obs_rms.var[0, 0, 0] == pytest.approx(5.0, rel=1e-4)
+    x = torch.zeros(1, *OBS_SHAPE)
+    x[0, 0, 0, 0] = 9.0
+    x[0, 0, 0, 1] = 1e6
+    out = im._input(x)
+    assert out[0, 0, 0, 0].item() == pytest.approx((9.0 - 4.0) / math.sqrt(5.0), rel=1e-3)
+    assert out[0, 0, 0, 1].item() == 5.0  # clipped (Eq. 3.7)
+    assert out.min().item() >= -5.0
+
+
+def test_running_mean_std_merges_batches_like_one_big_batch():
+    rms = prnd.RunningMeanStd(epsilon=1e-12)  # the prior (mean 0, var 1) weighs nothing
+    data = np.array([1.0, 2.0, 4.0, 8.0, 16.0, 32.0])
+    rms.update(data[:2])
+    rms.update(data[2:])
+    assert rms.mean == pytest.approx(data.mean()) and rms.var == pytest.approx(data.var())
+
+
+def test_intrinsic_return_normaliser_runs_forward_in_time_per_env():
+    norm = prnd.IntrinsicReturnNorm(num_envs=2, gamma=0.5)
+    r = np.array([[1.0, 0.0],    # t = 0: env 0, env 1
+                  [0.0, 2.0],    # t = 1
+                  [4.0, 0.0]])   # t = 2
+    out = norm(r)
+    # env 0: G = 1, 0.5, 4.25; env 1: G = 0, 2, 1
+    G = np.array([1.0, 0.5, 4.25, 0.0, 2.0, 1.0])
+    assert norm.G.tolist() == pytest.approx([4.25, 1.0])
+    assert out == pytest.approx(r / math.sqrt(G.var()), rel=1e-3)
+    # Had the filter run over envs instead of time (CleanRL #360), env 0's G would be 1, 0, ...
+    wrong = np.array([1.0, 0.5 * 1.0 + 0.0, 0.0, 2.0, 4.0, 2.0])
+    assert not np.allclose(out, r / math.sqrt(wrong.var()), rtol=1e-2)
+
+
+def test_intrinsic_return_normaliser_carries_over_rollouts():
+    norm = prnd.IntrinsicReturnNorm(num_envs=1, gamma=0.9)
+    norm(np.array([[1.0]]))
+    norm(np.array([[0.0]]))
+    assert norm.G.tolist() == pytest.approx([0.9])  # not reset between rollouts
+
+
+def test_rnd_predictor_learns_and_target_stays_fixed():
+    torch.manual_seed(0)
+    im = prnd.IntrinsicModule(OBS_SHAPE, 7, args_for(prnd, rnd_obs_norm=False, im_learning_rate=1e-3))
+    target_before = [p.clone() for p in im.target.parameters()]
+    obs = torch.randint(0, 10, (64,) + OBS_SHAPE).float()
+    first = im.update(obs, obs, None)["losses/rnd_loss"]
+    for _ in range(200):
+        last = im.update(obs, obs, None)["losses/rnd_loss"]
+    assert last < 0.2 * first
+    assert all(torch.equal(a, b) for a, b in zip(target_before, im.target.parameters()))
+
+
+# RIDE / ICM -------------------------------------------------------------------------------------
+def tiny_dynamics(module):
+    """The embedding replaced by phi(o) = (o_0, o_1) and the forward model by a fixed linear map."""
+    im = module.IntrinsicModule(OBS_SHAPE, 3, args_for(module, im_network="lightweight"))
+    w_phi = np.zeros((2, 147)); w_phi[0, 0] = 1.0; w_phi[1, 1] = 1.0
+    im.dynamics.phi = Linear147(w_phi)
+    fwd = nn.Linear(2 + 3, 2, bias=False)
+    with torch.no_grad():  # f(phi, a) = phi + (a == 2) * (1, 1)
+        fwd.weight.copy_(torch.tensor([[1, 0, 0, 0, 1], [0, 1, 0, 0, 1]], dtype=torch.float32))
+    im.dynamics.forward_model = fwd
+    return im
+
+
+def test_ride_bonus_is_the_embedding_distance():
+    im = tiny_dynamics(pride)
+    obs = torch.zeros(2, *OBS_SHAPE)
+    nxt = torch.zeros(2, *OBS_SHAPE)
+    nxt.view(2, -1)[0, 0], nxt.view(2, -1)[0, 1] = 3.0, 4.0  # phi moves by (3, 4)
+    got = im.rewards(obs, nxt, torch.tensor([0, 1]))
+    assert got.tolist() == pytest.approx([5.0, 0.0])
+
+
+def test_ride_bonus_is_divided_by_sqrt_of_the_episodic_count():
+    scale = pride.EpisodicScale(1, "ep")
+    factors = [scale([k], [d])[0] for k, d in [(b"x", False), (b"x", False), (b"y", False), (b"x", True), (b"x", False)]]
+    assert factors == pytest.approx([1, 1 / math.sqrt(2), 1, 1 / math.sqrt(3), 1])
+    # in the loop the bonus of s' is ||phi(s') - phi(s)|| times this factor (Eq. 4.4)
+    assert (5.0 * np.array(factors)).tolist() == pytest.approx([5, 5 / math.sqrt(2), 5, 5 / math.sqrt(3), 5])
+
+
+def test_first_scaling_and_no_scaling():
+    first = pride.EpisodicScale(2, "first")
+    assert first([b"a", b"a"], [False, False]).tolist() == [1.0, 1.0]  # per-env tables
+    assert first([b"a", b"b"], [False, False]).tolist() == [0.0, 1.0]
+    assert pride.EpisodicScale(2, "none")([b"a", b"a"], [False, False]).tolist() == [1.0, 1.0]
+
+
+def test_icm_bonus_is_the_forward_prediction_error():
+    im = tiny_dynamics(picm)
+    obs = torch.zeros(2, *OBS_SHAPE)
+    nxt = torch.zeros(2, *OBS_SHAPE)
+    nxt.view(2, -1)[:, 0] = 1.0  # phi(s') = (1, 0) for both
+    # a = 2: f = (0, 0) + (1, 1) = (1, 1) -> error (0, 1) -> 1; a = 0: f = (0, 0) -> error 1
+    nxt.view(2, -1)[1, 1] = 2.0  # second: phi(s') = (1, 2), f = (0, 0) -> sqrt(5)
+    got = im.rewards(obs, nxt, torch.tensor([2, 0]))
+    assert got.tolist() == pytest.approx([1.0, math.sqrt(5.0)])
+
+
+def test_ride_and_icm_use_the_same_dynamics_model_and_loss():
+    torch.manual_seed(0)
+    a = pride.IntrinsicModule(OBS_SHAPE, 7, args_for(pride))
+    torch.manual_seed(0)
+    b = picm.IntrinsicModule(OBS_SHAPE, 7, args_for(picm))
+    assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
+    obs = torch.randint(0, 10, (16,) + OBS_SHAPE).float()
+    acts = torch.randint(0, 7, (16,))
+    assert a.update(obs, obs.flip(0), acts) == b.update(obs, obs.flip(0), acts)
+
+
+@pytest.mark.parametrize("im_network", ["default", "lightweight"])
+def test_forward_and_inverse_losses_decrease_on_a_fixed_batch(im_network):
+    torch.manual_seed(0)
+    im = pride.IntrinsicModule(OBS_SHAPE, 7, args_for(pride, im_network=im_network, im_learning_rate=1e-3))
+    obs = torch.randint(0, 10, (64,) + OBS_SHAPE).float()
+    nxt = torch.randint(0, 10, (64,) + OBS_SHAPE).float()
+    acts = torch.randint(0, 7, (64,))
+    first = im.update(obs, nxt, acts)
+    for _ in range(150):
+        last = im.update(obs, nxt, acts)
+    assert last["losses/forward_loss"] < 0.5 * first["losses/forward_loss"]
+    assert last["losses/inverse_loss"] < 0.5 * first["losses/inverse_loss"]
+    total = 10.0 * last["losses/forward_loss"] + 0.1 * last["losses/inverse_loss"]
+    assert last["losses/im_loss"] == pytest.approx(total, rel=0.2)  # the loss is taken before the step
+
+
+def test_im_network_choices_have_the_documented_sizes():
+    assert pride.Embedding(OBS_SHAPE, "default").out_features == 32
+    lw = pride.Embedding(OBS_SHAPE, "lightweight")
+    assert lw.out_features == 64 and lw(torch.zeros(2, *OBS_SHAPE)).shape == (2, 64)
+    im = pride.IntrinsicModule(OBS_SHAPE, 7, args_for(pride))
+    assert im.dynamics.forward_model[0].in_features == 32 + 7 and im.dynamics.forward_model[0].out_features == 256
+    assert im.dynamics.inverse_model[0].in_features == 64 and im.dynamics.inverse_model[-1].out_features == 7
