@@ -1,0 +1,128 @@
+"""The training loops of every MiniGrid script on tiny envs whose episode ends are known:
+autoreset and bootstrapping, and (neural IM scripts) the bonus times the episodic factor."""
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import ppo_bebold as pb
+import ppo_icm as picm
+import ppo_rapid_bebold as pr
+import ppo_ride as pride
+import ppo_rnd as prnd
+
+
+class TinyEnv(gym.Env):
+    """obs[0, 0, 0] = (steps taken in the episode) % period; the episode ends after `length`
+    steps, by a terminal (terminate=True) or a truncation."""
+
+    def __init__(self, length, terminate, period=1000, level=0):
+        self.length, self.terminate, self.period, self.level = length, terminate, period, level
+        self.observation_space = gym.spaces.Box(0, 255, (7, 7, 3), np.uint8)
+        self.action_space = gym.spaces.Discrete(7)
+
+    def _obs(self):
+        obs = np.zeros((7, 7, 3), np.uint8)
+        obs[0, 0, 0] = self.t % self.period
+        return obs
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return self._obs(), {"level": self.level}
+
+    def step(self, action):
+        self.t += 1
+        end = self.t == self.length
+        return self._obs(), 0.0, end and self.terminate, end and not self.terminate, {}
+
+
+def tiny_env_fn(period=1000):
+    def make_env(env_id, idx, args, run_dir):
+        # env 0: terminal after 5 steps; env 1: truncated after 7
+        env = TinyEnv(5, True, period, level=10) if idx % 2 == 0 else TinyEnv(7, False, period, level=11)
+        return lambda: gym.wrappers.RecordEpisodeStatistics(env)
+    return make_env
+
+
+def tiny_args(module, **kw):
+    return module.Args(env_id="MiniGrid-Empty-5x5-v0", num_envs=2, num_steps=16, minibatch_size=32,
+                       total_timesteps=32, run_name="tiny", env_workers=1, progress_interval=1000.0, **kw)
+
+
+@pytest.mark.parametrize("module", [pb, pr, prnd, pride, picm], ids=lambda m: m.__name__)
+def test_terminals_are_not_bootstrapped_and_truncations_are(module, monkeypatch, tmp_path):
+    monkeypatch.setattr(module, "make_env", tiny_env_fn())
+    monkeypatch.chdir(tmp_path)
+    seen = {}
+    real_gae = module.compute_gae
+
+    def spy_gae(rewards, values, dones, bootstrap, next_value, gamma, gae_lambda):
+        seen.update(values=values.copy(), dones=dones.copy(), bootstrap=bootstrap.copy())
+        return real_gae(rewards, values, dones, bootstrap, next_value, gamma, gae_lambda)
+
+    monkeypatch.setattr(module, "compute_gae", spy_gae)
+    extra = {"obs_norm_init_steps": 0} if module is prnd else {}
+    summary = module.train(tiny_args(module, **extra))
+    assert summary["episodes"] == 5
+    expected = np.zeros((16, 2))
+    expected[[4, 9, 14], 0] = 1
+    expected[[6, 13], 1] = 1
+    assert (seen["dones"] == expected).all()
+    b = seen["bootstrap"]
+    assert (b[:, 0] == 0).all()
+    assert list(np.flatnonzero(b[:, 1])) == [6, 13]
+    assert b[6, 1] == pytest.approx(b[13, 1])  # both from V(the real last obs, t = 7)
+    assert b[6, 1] != pytest.approx(seen["values"][7, 1])  # not from V(reset obs)
+
+
+def test_bebold_counts_reset_and_real_next_observations(monkeypatch, tmp_path):
+    monkeypatch.setattr(pb, "make_env", tiny_env_fn())
+    monkeypatch.chdir(tmp_path)
+    summary = pb.train(tiny_args(pb))
+    # states 0 (every reset) to 7; the final obs 5 and 7 count, the reset obs 0 counts too
+    assert summary["unique_states"] == 8
+
+
+def test_rapid_buffer_gets_each_finished_episode_with_its_level(monkeypatch, tmp_path):
+    monkeypatch.setattr(pr, "make_env", tiny_env_fn())
+    monkeypatch.chdir(tmp_path)
+    added = []
+    real_add = pr.RankingBuffer.add
+
+    def spy_add(self, obs, actions, ext_return, level=0, extra=0.0):
+        added.append(([int(o[0, 0, 0]) for o in obs], len(actions), level))
+        return real_add(self, obs, actions, ext_return, level, extra)
+
+    monkeypatch.setattr(pr.RankingBuffer, "add", spy_add)
+    pr.train(tiny_args(pr, bc_batch_size=4))
+    # env 0: three episodes of 5 steps, o_t = 0..4; env 1: two of 7, o_t = 0..6
+    assert sorted(added) == sorted([([0, 1, 2, 3, 4], 5, 10)] * 3 + [([0, 1, 2, 3, 4, 5, 6], 7, 11)] * 2)
+
+
+@pytest.mark.parametrize("module, scaling, expected", [
+    # period 2: s' = 1, 0, 1, 0, 1 (terminal) in env 0; N_ep of s' = 1, 1, 2, 2, 3
+    (pride, "ep", [1, 1, 1 / math.sqrt(2), 1 / math.sqrt(2), 1 / math.sqrt(3)]),
+    (picm, "first", [1, 1, 0, 0, 0]),
+    (prnd, "none", [1, 1, 1, 1, 1]),
+])
+def test_neural_bonus_is_multiplied_by_the_episodic_factor(module, scaling, expected, monkeypatch, tmp_path):
+    monkeypatch.setattr(module, "make_env", tiny_env_fn(period=2))
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(module.IntrinsicModule, "rewards", lambda self, o, n, a: torch.full((o.shape[0],), 2.0))
+    monkeypatch.setattr(module.IntrinsicModule, "normalize", lambda self, r: r)
+    seen = {}
+    real_combine = module.combine_rewards
+
+    def spy(r_ext, r_int, beta, divide):
+        seen["r_int"] = r_int.copy()
+        return real_combine(r_ext, r_int, beta, divide)
+
+    monkeypatch.setattr(module, "combine_rewards", spy)
+    extra = {"obs_norm_init_steps": 0} if module is prnd else {}
+    module.train(tiny_args(module, episodic_scaling=scaling, **extra))
+    r = seen["r_int"][:, 0]  # env 0
+    assert r[:5] == pytest.approx(2.0 * np.array(expected))
+    assert r[5:10] == pytest.approx(2.0 * np.array(expected))  # the episodic table was cleared
