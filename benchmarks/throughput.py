@@ -1,4 +1,4 @@
-"""Throughput of ppo_counts.py: raw env stepping vs. training, on this machine.
+"""Throughput of the MiniGrid scripts: raw env stepping vs. training, on this machine.
 
     python benchmarks/throughput.py              # 3 repeats of ~200k frames each
     python benchmarks/throughput.py --quick      # one short repeat (a smoke check)
@@ -10,6 +10,7 @@ The machine is noisy: repeats alternate between the measurements and medians are
 Run it on an otherwise idle machine.
 """
 import argparse
+import glob
 import json
 import os
 import statistics
@@ -21,6 +22,7 @@ import time
 import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+MINIGRID_SCRIPTS = sorted(os.path.basename(p)[:-3] for p in glob.glob(os.path.join(ROOT, "ppo_*.py")) if "hetero" not in p)
 
 
 def raw_sps(script, env_id, env_workers, frames):
@@ -53,7 +55,7 @@ def train_sps(script, env_id, frames, extra=()):
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env-id", default="MiniGrid-MultiRoom-N7-S4-v0")
-    p.add_argument("--scripts", nargs="+", default=["ppo_counts"])
+    p.add_argument("--scripts", nargs="+", default=MINIGRID_SCRIPTS, help="default: every MiniGrid script")
     p.add_argument("--frames", type=int, default=204_800)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--quick", action="store_true", help="one repeat of 20,480 frames")

@@ -12,6 +12,7 @@ def test_throughput_quick(tmp_path):
                          cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr
     assert f"{os.cpu_count()} cores" in out.stdout
-    for name in ("raw, SyncVectorEnv", "raw, grouped (default)", "train ppo_counts"):
+    scripts = ["ppo_bebold", "ppo_counts", "ppo_icm", "ppo_rapid_bebold", "ppo_ride", "ppo_rnd"]
+    for name in ["raw, SyncVectorEnv", "raw, grouped (default)"] + [f"train {s}" for s in scripts]:
         m = re.search(re.escape(name) + r"\s+([\d,]+)\s+([\d.]+)", out.stdout)
         assert m and float(m.group(1).replace(",", "")) > 0, out.stdout

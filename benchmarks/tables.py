@@ -1,0 +1,144 @@
+"""Result tables in the thesis's format from a grid's run folders, as Markdown and CSV.
+
+    python benchmarks/tables.py benchmarks/grids/ch4_scaling.json            # prints Markdown
+    python benchmarks/tables.py benchmarks/grids/ch4_scaling.json --out results/
+
+A cell is the mean over seeds of the frames (in millions) at which the run's 100-episode
+mean extrinsic return first reached the optimal return, with the frames at 95% of it in
+parentheses (thesis Tables 4.2 to 4.5). A mean needs every seed to have reached it; where
+one did not, the cell says "> budget" (budget in millions), keeping the 95% figure when all
+seeds reached that ("> 30 (29.96)", as Table 4.5 does). "[2/3 seeds]" marks a cell with
+fewer finished runs than the grid has seeds, and "-" one with none. Next to each env column
+stands the thesis's published cell, where benchmarks/thesis_results.json has it.
+"""
+import argparse
+import csv
+import io
+import json
+import os
+import sys
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+SHORT = {  # the thesis's names for the envs
+    "MiniGrid-MultiRoom-N7-S4-v0": "MN7S4", "MiniGrid-MultiRoom-N10-S4-v0": "MN10S4",
+    "MiniGrid-MultiRoom-N7-S8-v0": "MN7S8", "MiniGrid-MultiRoom-N12-S10-v0": "MN12S10",
+    "MiniGrid-KeyCorridorS3R3-v0": "KS3R3", "MiniGrid-KeyCorridorS4R3-v0": "KS4R3",
+    "MiniGrid-ObstructedMaze-2Dlh-v0": "O2Dlh",
+}
+
+
+def read_summaries(workdir, grid, label, env_id, seeds):
+    out = []
+    for seed in seeds:
+        path = os.path.join(workdir, "runs", grid, label, f"{env_id}__seed{seed}", "summary.json")
+        if os.path.isfile(path):
+            with open(path) as f:
+                out.append(json.load(f))
+    return out
+
+
+def cell(summaries, n_seeds):
+    """(text, numbers) for one (experiment, env) cell; numbers feed the CSV."""
+    if not summaries:
+        return "-", {"seeds": 0}
+    budget = max(s["total_timesteps"] for s in summaries) / 1e6
+    opt = [s.get("frames_to_optimal") for s in summaries]
+    p95 = [s.get("frames_to_95_optimal") for s in summaries]
+    mean = lambda xs: sum(xs) / len(xs) / 1e6  # noqa: E731
+    opt_m = mean(opt) if None not in opt else None
+    p95_m = mean(p95) if None not in p95 else None
+    budget_s = f"{budget:g}"
+    if opt_m is not None:
+        text = f"{opt_m:.2f} ({p95_m:.2f})"
+    elif p95_m is not None:
+        text = f"> {budget_s} ({p95_m:.2f})"
+    else:
+        text = f"> {budget_s}"
+    if len(summaries) < n_seeds:
+        text += f" [{len(summaries)}/{n_seeds} seeds]"
+    numbers = {"seeds": len(summaries), "budget_M": budget, "optimal_M": opt_m, "optimal95_M": p95_m,
+               "reached": sum(x is not None for x in opt), "per_seed_optimal_M": [None if x is None else x / 1e6 for x in opt]}
+    return text, numbers
+
+
+def build(grid_path, workdir=".", thesis_path=os.path.join(HERE, "thesis_results.json")):
+    with open(grid_path) as f:
+        grid = json.load(f)
+    thesis = {}
+    if os.path.isfile(thesis_path):
+        with open(thesis_path) as f:
+            thesis = json.load(f).get(grid["name"], {})
+    envs = []
+    for exp in grid["experiments"]:
+        envs += [e for e in exp["envs"] if e not in envs]
+    rows = []
+    for exp in grid["experiments"]:
+        cells = {}
+        for env_id in envs:
+            if env_id in exp["envs"]:
+                s = read_summaries(workdir, grid["name"], exp["label"], env_id, exp["seeds"])
+                cells[env_id] = cell(s, len(exp["seeds"]))
+            else:
+                cells[env_id] = ("", {"seeds": 0})
+        rows.append((exp["label"], cells, thesis.get(exp["label"], {})))
+    return grid, envs, rows
+
+
+def markdown(grid, envs, rows):
+    with_thesis = any(t for _, _, t in rows)
+    head = ["experiment"]
+    for e in envs:
+        head.append(SHORT.get(e, e))
+        if with_thesis:
+            head.append(f"{SHORT.get(e, e)} thesis")
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for label, cells, thesis in rows:
+        row = [label]
+        for e in envs:
+            row.append(cells[e][0])
+            if with_thesis:
+                row.append(thesis.get(e, ""))
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def csv_text(grid, envs, rows):
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["experiment", "env_id", "cell", "seeds", "reached", "optimal_M", "optimal95_M", "budget_M",
+                "per_seed_optimal_M", "thesis"])
+    for label, cells, thesis in rows:
+        for e in envs:
+            text, n = cells[e]
+            if not text:
+                continue
+            w.writerow([label, e, text, n["seeds"], n.get("reached", ""), n.get("optimal_M", ""),
+                        n.get("optimal95_M", ""), n.get("budget_M", ""),
+                        " ".join("" if x is None else f"{x:.4f}" for x in n.get("per_seed_optimal_M", [])),
+                        thesis.get(e, "")])
+    return buf.getvalue()
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("grid", help="grid file (JSON)")
+    p.add_argument("--workdir", default=".", help="the folder that holds runs/")
+    p.add_argument("--out", default=None, help="write {grid}.md and {grid}.csv into this folder")
+    a = p.parse_args(argv)
+    if not os.path.isfile(a.grid):
+        print(f"tables.py: error: no grid file '{a.grid}'", file=sys.stderr)
+        return 2
+    grid, envs, rows = build(a.grid, a.workdir)
+    md = markdown(grid, envs, rows)
+    print(md, end="")
+    if a.out:
+        os.makedirs(a.out, exist_ok=True)
+        with open(os.path.join(a.out, f"{grid['name']}.md"), "w") as f:
+            f.write(md)
+        with open(os.path.join(a.out, f"{grid['name']}.csv"), "w", newline="") as f:
+            f.write(csv_text(grid, envs, rows))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,225 @@
+"""benchmarks/: the grid runner (local, resume, stop at optimal, SLURM script), the table
+builder on hand-made run folders, and the plots."""
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+
+import pytest
+
+from conftest import ROOT
+
+sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+import plots  # noqa: E402
+import run_grid  # noqa: E402
+import tables  # noqa: E402
+
+TINY = ["--num-envs", "4", "--num-steps", "32", "--minibatch-size", "64", "--progress-interval", "1000"]
+
+
+def write_grid(tmp_path, experiments, name="tiny"):
+    path = tmp_path / f"{name}.json"
+    path.write_text(json.dumps({"name": name, "experiments": experiments}))
+    return str(path)
+
+
+def tiny_grid(tmp_path, budget=256, extra=()):
+    return write_grid(tmp_path, [
+        {"label": "counts", "script": "ppo_counts.py", "flags": TINY + list(extra),
+         "envs": {"MiniGrid-Empty-5x5-v0": budget}, "seeds": [1, 2]},
+    ])
+
+
+def test_runner_runs_a_grid_and_skips_finished_runs(tmp_path, capsys):
+    grid = tiny_grid(tmp_path)
+    assert run_grid.main([grid, "--workers", "2", "--workdir", str(tmp_path)]) == 0
+    for seed in (1, 2):
+        run = tmp_path / "runs" / "tiny" / "counts" / f"MiniGrid-Empty-5x5-v0__seed{seed}"
+        summary = json.loads((run / "summary.json").read_text())
+        assert summary["global_step"] == 256 and summary["seed"] == seed
+        log = (run / "stdout.log").read_text()
+        assert "--env-workers 0 --torch-threads 1" in log  # two workers share the cores
+        assert "step 256/256" in log  # the script's own output went to the log
+    out = capsys.readouterr().out
+    assert out.count(" done tiny/counts/") == 2 and "2 of 2 runs done" in out
+    # launched again: nothing to do
+    assert run_grid.main([grid, "--workers", "2", "--workdir", str(tmp_path)]) == 0
+    assert capsys.readouterr().out.count("skip") == 2
+
+
+def test_runner_resumes_an_interrupted_run(tmp_path, capsys):
+    grid = tiny_grid(tmp_path, budget=512)
+    run = tmp_path / "runs" / "tiny" / "counts" / "MiniGrid-Empty-5x5-v0__seed1"
+    # a run interrupted after 2 updates: its checkpoint and an interrupted summary
+    cmd = run_grid.command(run_grid.expand(run_grid.load_grid(grid))[0], "tiny", 1)
+    cmd[cmd.index("--total-timesteps") + 1] = "256"
+    subprocess.run(cmd, cwd=tmp_path, check=True, capture_output=True)
+    summary = json.loads((run / "summary.json").read_text())
+    summary["interrupted"] = True
+    (run / "summary.json").write_text(json.dumps(summary))
+    assert run_grid.status(str(run)) == "resume"
+    assert run_grid.main([grid, "--workers", "1", "--workdir", str(tmp_path), "--seeds", "1"]) == 0
+    assert "--resume" in (run / "stdout.log").read_text()
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["update"] for r in rows] == [1, 2, 3, 4]  # went on from update 2
+    assert run_grid.status(str(run)) == "done"
+
+
+def test_runner_stops_a_run_at_the_optimal_return(tmp_path, monkeypatch, capsys):
+    # Empty-5x5 with a tiny "optimal" return is reached as soon as 100 episodes are in
+    monkeypatch.setattr(run_grid, "optimal_returns", lambda: {"MiniGrid-Empty-5x5-v0": 0.01})
+    grid = tiny_grid(tmp_path, budget=2_000_000, extra=["--optimal-return", "0.01"])
+    t0 = time.time()
+    assert run_grid.main([grid, "--workers", "2", "--workdir", str(tmp_path), "--stop-at-optimal"]) == 0
+    assert time.time() - t0 < 300
+    run = tmp_path / "runs" / "tiny" / "counts" / "MiniGrid-Empty-5x5-v0__seed1"
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["interrupted"] and summary["global_step"] < 2_000_000
+    assert summary["frames_to_optimal"] is not None
+    assert (run / "stopped_at_optimal").exists() and run_grid.status(str(run)) == "done"
+
+
+def test_budget_scaling_and_selection(tmp_path):
+    grid = run_grid.load_grid(os.path.join(ROOT, "benchmarks", "grids", "ch4_scaling.json"))
+    runs = run_grid.expand(grid)
+    assert len(runs) == 12 * 5 * 3
+    small = run_grid.expand(grid, budget_scale=0.1, only=["RIDE_ep"], envs=["MiniGrid-KeyCorridorS3R3-v0"], seeds=[2])
+    assert [(r.label, r.env_id, r.seed, r.budget) for r in small] == [
+        ("RIDE_ep", "MiniGrid-KeyCorridorS3R3-v0", 2, 3_000_000)]
+    assert run_grid.expand(grid, max_timesteps=1000)[0].budget == 1000
+
+
+@pytest.mark.parametrize("name", sorted(os.listdir(os.path.join(ROOT, "benchmarks", "grids"))))
+def test_every_grid_file_loads_and_its_flags_parse(name):
+    grid = run_grid.load_grid(os.path.join(ROOT, "benchmarks", "grids", name))
+    import importlib
+
+    for exp in grid["experiments"]:
+        module = importlib.import_module(exp["script"][:-3])
+        for env_id in exp["envs"]:
+            args = module.tyro.cli(module.Args, args=["--env-id", env_id] + exp["flags"])
+            module.check_args(args)  # a valid configuration, before any run starts
+
+
+def test_bad_grid_input_is_one_line(tmp_path, capsys):
+    assert run_grid.main([str(tmp_path / "nope.json")]) == 2
+    assert "cannot read grid file" in capsys.readouterr().err
+    bad = write_grid(tmp_path, [{"label": "x", "script": "ppo_nothing.py", "envs": {}, "seeds": [1]}], "bad")
+    assert run_grid.main([bad]) == 2
+    assert "no script ppo_nothing.py" in capsys.readouterr().err
+    assert run_grid.main([tiny_grid(tmp_path), "--index", "5"]) == 2
+    assert "out of range" in capsys.readouterr().err
+
+
+def test_slurm_script(tmp_path, capsys):
+    grid = os.path.join(ROOT, "benchmarks", "grids", "repo_checks.json")
+    assert run_grid.main([grid, "--slurm", "--dry-run", "--workdir", str(tmp_path), "--partition", "cpu",
+                          "--budget-scale", "0.5", "--stop-at-optimal", "--max-parallel", "4"]) == 0
+    script = capsys.readouterr().out
+    n = len(run_grid.expand(run_grid.load_grid(grid)))
+    assert script.startswith("#!/bin/bash\n")
+    assert f"#SBATCH --array=0-{n - 1}%4" in script
+    assert "#SBATCH --partition=cpu" in script and "#SBATCH --cpus-per-task=2" in script
+    assert '--index "$SLURM_ARRAY_TASK_ID"' in script and "--budget-scale 0.5" in script
+    assert "--stop-at-optimal" in script
+    assert subprocess.run(["bash", "-n"], input=script, text=True).returncode == 0  # valid bash
+
+
+def test_an_array_task_runs_exactly_its_run(tmp_path):
+    grid = tiny_grid(tmp_path)
+    assert run_grid.main([grid, "--index", "1", "--workdir", str(tmp_path)]) == 0
+    runs = tmp_path / "runs" / "tiny" / "counts"
+    assert sorted(os.listdir(runs)) == ["MiniGrid-Empty-5x5-v0__seed2"]
+
+
+@pytest.mark.skipif(shutil.which("sbatch") is None or shutil.which("slurmctld") is None,
+                    reason="SLURM is not installed here")
+def test_a_real_slurm_submission(tmp_path):
+    from slurm_local import local_slurm
+
+    grid = tiny_grid(tmp_path)
+    with local_slurm(tmp_path / "slurm") as env:
+        out = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", "run_grid.py"), grid, "--slurm",
+                              "--workdir", str(tmp_path), "--cpus-per-task", "1", "--mem", "500M", "--time", "00:10:00"],
+                             capture_output=True, text=True, env=env, timeout=60)
+        assert out.returncode == 0 and "Submitted batch job" in out.stdout, out.stdout + out.stderr
+        deadline = time.time() + 300
+        summaries = [tmp_path / "runs" / "tiny" / "counts" / f"MiniGrid-Empty-5x5-v0__seed{s}" / "summary.json" for s in (1, 2)]
+        while time.time() < deadline and not all(p.exists() for p in summaries):
+            time.sleep(2)
+        assert all(p.exists() for p in summaries), os.listdir(tmp_path / "runs" / "slurm")
+
+
+# Tables ---------------------------------------------------------------------------------------
+def fake_run(root, grid, label, env_id, seed, opt, p95, budget=1_000_000):
+    run = root / "runs" / grid / label / f"{env_id}__seed{seed}"
+    run.mkdir(parents=True)
+    (run / "summary.json").write_text(json.dumps({
+        "frames_to_optimal": opt, "frames_to_95_optimal": p95, "total_timesteps": budget, "global_step": budget,
+        "optimal_return": 0.77}))
+    return run
+
+
+def test_table_cells_reached_only_95_and_never(tmp_path):
+    env = "MiniGrid-MultiRoom-N7-S4-v0"
+    grid = write_grid(tmp_path, [
+        {"label": "reached", "script": "ppo_counts.py", "flags": [], "envs": {env: 1_000_000}, "seeds": [1, 2]},
+        {"label": "only95", "script": "ppo_counts.py", "flags": [], "envs": {env: 1_000_000}, "seeds": [1, 2]},
+        {"label": "never", "script": "ppo_counts.py", "flags": [], "envs": {env: 1_000_000}, "seeds": [1, 2]},
+        {"label": "partial", "script": "ppo_counts.py", "flags": [], "envs": {env: 1_000_000}, "seeds": [1, 2, 3]},
+        {"label": "missing", "script": "ppo_counts.py", "flags": [], "envs": {env: 1_000_000}, "seeds": [1]},
+    ], "hand")
+    fake_run(tmp_path, "hand", "reached", env, 1, 500_000, 400_000)
+    fake_run(tmp_path, "hand", "reached", env, 2, 700_000, 500_000)
+    fake_run(tmp_path, "hand", "only95", env, 1, None, 800_000)
+    fake_run(tmp_path, "hand", "only95", env, 2, 900_000, 600_000)
+    fake_run(tmp_path, "hand", "never", env, 1, None, None)
+    fake_run(tmp_path, "hand", "never", env, 2, None, 900_000)
+    fake_run(tmp_path, "hand", "partial", env, 1, 300_000, 200_000)
+    _, envs, rows = tables.build(grid, str(tmp_path), thesis_path=str(tmp_path / "none.json"))
+    cells = {label: c[env][0] for label, c, _ in rows}
+    assert cells == {"reached": "0.60 (0.45)", "only95": "> 1 (0.70)", "never": "> 1", "partial": "0.30 (0.20) [1/3 seeds]",
+                     "missing": "-"}
+    md = tables.markdown(*tables.build(grid, str(tmp_path), thesis_path=str(tmp_path / "none.json")))
+    assert md.splitlines()[0] == "| experiment | MN7S4 |" and "| reached | 0.60 (0.45) |" in md
+    csv_rows = tables.csv_text(*tables.build(grid, str(tmp_path))).splitlines()
+    assert csv_rows[1].startswith("reached,MiniGrid-MultiRoom-N7-S4-v0,0.60 (0.45),2,2,0.6,0.45,1.0,0.5000 0.7000")
+
+
+def test_table_puts_the_thesis_numbers_beside(tmp_path, capsys):
+    env = "MiniGrid-MultiRoom-N7-S4-v0"
+    grid = write_grid(tmp_path, [{"label": "COUNTS_ep", "script": "ppo_counts.py", "flags": [], "envs": {env: 1e6},
+                                  "seeds": [1]}], "ch4_scaling")
+    fake_run(tmp_path, "ch4_scaling", "COUNTS_ep", env, 1, 600_000, 300_000)
+    assert tables.main([grid, "--workdir", str(tmp_path), "--out", str(tmp_path / "out")]) == 0
+    md = (tmp_path / "out" / "ch4_scaling.md").read_text()
+    assert "| experiment | MN7S4 | MN7S4 thesis |" in md and "| COUNTS_ep | 0.60 (0.30) | 0.76 (0.56) |" in md
+    assert (tmp_path / "out" / "ch4_scaling.csv").read_text().strip().endswith("0.76 (0.56)")
+
+
+# Plots ----------------------------------------------------------------------------------------
+def test_curves_and_heatmaps_are_written(tmp_path):
+    import numpy as np
+
+    env = "MiniGrid-MultiRoom-N7-S4-v0"
+    grid = write_grid(tmp_path, [{"label": "a", "script": "ppo_counts.py", "flags": [], "envs": {env: 1e6},
+                                  "seeds": [1, 2]}], "curves")
+    for seed, slope in ((1, 1.0), (2, 0.5)):
+        run = fake_run(tmp_path, "curves", "a", env, seed, None, None)
+        with open(run / "metrics.jsonl", "w") as f:
+            f.write(json.dumps({"global_step": 0, "charts/episodic_return": float("nan")}) + "\n")
+            for k in range(1, 11):
+                f.write(json.dumps({"global_step": 1000 * k, "charts/episodic_return": slope * k / 10}) + "\n")
+    written = plots.curves(grid, str(tmp_path), str(tmp_path / "png"))
+    assert [os.path.basename(p) for p in written] == ["curves__MN7S4.png"]
+    assert open(written[0], "rb").read(8) == b"\x89PNG\r\n\x1a\n"
+    frames, returns = plots.load_curve(tmp_path / "runs" / "curves" / "a" / f"{env}__seed1")
+    assert frames[0] == 1000 and returns[-1] == 1.0  # the NaN row before any episode is dropped
+    x, ys = plots.on_common_axis([(np.array([0.0, 10.0]), np.array([0.0, 1.0])), (np.array([0.0, 5.0]), np.array([0.0, 1.0]))], 11)
+    assert ys[0, 5] == pytest.approx(0.5) and np.isnan(ys[1, 6])  # a shorter run ends, it is not extended
+    np.save(tmp_path / "visits_agent0.npy", np.arange(30 * 26).reshape(30, 26))
+    np.save(tmp_path / "not_a_map.npy", np.arange(5))
+    png = plots.heatmaps(str(tmp_path), str(tmp_path / "maps"))
+    assert [os.path.basename(p) for p in png] == ["visits_agent0.png"]
