@@ -1,4 +1,4 @@
-"""Autoreset handling on a tiny env whose episode ends are known."""
+"""split_autoreset on a tiny env whose episode ends are known (the training loops: test_loops.py)."""
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -56,34 +56,3 @@ def test_split_autoreset_gives_real_last_obs(workers, monkeypatch, tmp_path):
             assert real[i, 0, 0, 0] == obs[i, 0, 0, 0] and final_infos[i] is None
     envs.close()
     assert ends == [(5, 0, True, False), (7, 1, False, True), (10, 0, True, False), (14, 1, False, True)]
-
-
-def test_training_loop_counts_real_obs_and_bootstraps_truncations_only(monkeypatch, tmp_path):
-    monkeypatch.setattr(pc, "make_env", tiny_env_fn)
-    monkeypatch.chdir(tmp_path)
-    seen = {}
-    real_gae = pc.compute_gae
-
-    def spy_gae(rewards, values, dones, bootstrap, next_value, gamma, gae_lambda):
-        seen.update(values=values.copy(), dones=dones.copy(), bootstrap=bootstrap.copy())
-        return real_gae(rewards, values, dones, bootstrap, next_value, gamma, gae_lambda)
-
-    monkeypatch.setattr(pc, "compute_gae", spy_gae)
-    args = pc.Args(env_id="MiniGrid-Empty-5x5-v0", num_envs=2, num_steps=16, minibatch_size=32,
-                   total_timesteps=32, run_name="tiny", env_workers=1, progress_interval=1000.0)
-    summary = pc.train(args)
-    # env 0 ends at steps 5, 10, 15 (terminal); env 1 at 7, 14 (truncation)
-    assert summary["episodes"] == 5
-    expected_dones = np.zeros((16, 2))
-    expected_dones[[4, 9, 14], 0] = 1
-    expected_dones[[6, 13], 1] = 1
-    assert (seen["dones"] == expected_dones).all()
-    b = seen["bootstrap"]
-    assert (b[:, 0] == 0).all()  # true terminals are never bootstrapped
-    nonzero = np.flatnonzero(b[:, 1])
-    assert list(nonzero) == [6, 13]
-    # both truncations bootstrap from V(obs t=7), not from V(reset obs) stored at the next step
-    assert b[6, 1] == pytest.approx(b[13, 1])
-    assert b[6, 1] != pytest.approx(seen["values"][7, 1])
-    # counted states are the real next observations 1..7; the reset obs (0) is never a next state
-    assert summary["unique_states"] == 7

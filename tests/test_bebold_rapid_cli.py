@@ -1,28 +1,15 @@
 """ppo_bebold.py and ppo_rapid_bebold.py as a user runs them: bad input, smoke runs, BC schedules,
 level reseeding, determinism and resume."""
-import json
-
 import numpy as np
 import pytest
 import torch
 
+from conftest import assert_one_line_error, read_jsonl, run_main
 import ppo_bebold as pb
 import ppo_rapid_bebold as pr
 
 SMALL = ["--env", "MiniGrid-Empty-5x5-v0", "--num-envs", "4", "--num-steps", "32", "--minibatch-size", "64",
          "--total-timesteps", "512", "--progress-interval", "1000"]
-
-
-def read_jsonl(path):
-    with open(path) as f:
-        return [json.loads(line) for line in f]
-
-
-def run_main(module, argv):
-    try:
-        return module.main(argv)
-    except SystemExit as e:
-        return e.code
 
 
 @pytest.mark.parametrize("module, argv, message", [
@@ -36,12 +23,7 @@ def run_main(module, argv):
     (pr, ["--bc-updates-per-episode", "0"], "--bc-updates-per-episode must be positive"),
 ])
 def test_bad_input_is_one_line_before_any_work(module, argv, message, capsys, monkeypatch):
-    built = []
-    monkeypatch.setattr(module, "make_envs", lambda *a, **k: built.append(1))
-    assert run_main(module, argv) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and message in err[0], err
-    assert not built
+    assert_one_line_error(module, argv, message, capsys, monkeypatch)
 
 
 def test_bebold_smoke_run(tmp_path, monkeypatch):

@@ -10,22 +10,15 @@ import pytest
 import torch
 
 import ppo_counts as pc
-from conftest import ROOT
+import conftest
+from conftest import ROOT, read_jsonl
 
 SMALL = ["--env", "MiniGrid-Empty-5x5-v0", "--num-envs", "4", "--num-steps", "32", "--minibatch-size", "64",
          "--total-timesteps", "512", "--progress-interval", "1000"]
 
 
-def read_jsonl(path):
-    with open(path) as f:
-        return [json.loads(line) for line in f]
-
-
-def run_main(argv, capsys=None):
-    try:
-        return pc.main(argv)
-    except SystemExit as e:
-        return e.code
+def run_main(argv):
+    return conftest.run_main(pc, argv)
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -43,12 +36,7 @@ def run_main(argv, capsys=None):
     (["--resume", "/nonexistent/checkpoint.pt"], "no checkpoint file"),
 ])
 def test_bad_input_is_one_line_before_any_work(argv, message, capsys, monkeypatch):
-    built = []
-    monkeypatch.setattr(pc, "make_envs", lambda *a, **k: built.append(1))
-    assert run_main(argv) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and message in err[0], err
-    assert not built  # no env was built
+    conftest.assert_one_line_error(pc, argv, message, capsys, monkeypatch)
 
 
 def test_missing_optional_package_for_video(capsys, monkeypatch):

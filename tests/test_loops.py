@@ -8,6 +8,7 @@ import pytest
 import torch
 
 import ppo_bebold as pb
+import ppo_counts as pc
 import ppo_icm as picm
 import ppo_rapid_bebold as pr
 import ppo_ride as pride
@@ -52,7 +53,7 @@ def tiny_args(module, **kw):
                        total_timesteps=32, run_name="tiny", env_workers=1, progress_interval=1000.0, **kw)
 
 
-@pytest.mark.parametrize("module", [pb, pr, prnd, pride, picm], ids=lambda m: m.__name__)
+@pytest.mark.parametrize("module", [pc, pb, pr, prnd, pride, picm], ids=lambda m: m.__name__)
 def test_terminals_are_not_bootstrapped_and_truncations_are(module, monkeypatch, tmp_path):
     monkeypatch.setattr(module, "make_env", tiny_env_fn())
     monkeypatch.chdir(tmp_path)
@@ -76,6 +77,13 @@ def test_terminals_are_not_bootstrapped_and_truncations_are(module, monkeypatch,
     assert list(np.flatnonzero(b[:, 1])) == [6, 13]
     assert b[6, 1] == pytest.approx(b[13, 1])  # both from V(the real last obs, t = 7)
     assert b[6, 1] != pytest.approx(seen["values"][7, 1])  # not from V(reset obs)
+
+
+def test_counts_count_the_real_next_observations_only(monkeypatch, tmp_path):
+    monkeypatch.setattr(pc, "make_env", tiny_env_fn())
+    monkeypatch.chdir(tmp_path)
+    # counted states are the real next observations 1..7; the reset obs (0) is never a next state
+    assert pc.train(tiny_args(pc))["unique_states"] == 7
 
 
 def test_bebold_counts_reset_and_real_next_observations(monkeypatch, tmp_path):

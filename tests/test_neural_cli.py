@@ -1,11 +1,10 @@
 """ppo_rnd.py, ppo_ride.py and ppo_icm.py as a user runs them: bad input, smoke runs, options,
 determinism and resume."""
-import json
-
 import numpy as np
 import pytest
 import torch
 
+from conftest import assert_one_line_error, read_jsonl, run_main
 import ppo_icm as picm
 import ppo_ride as pride
 import ppo_rnd as prnd
@@ -13,18 +12,6 @@ import ppo_rnd as prnd
 SMALL = ["--env", "MiniGrid-Empty-5x5-v0", "--num-envs", "4", "--num-steps", "32", "--minibatch-size", "64",
          "--total-timesteps", "512", "--progress-interval", "1000"]
 MODULES = [prnd, pride, picm]
-
-
-def read_jsonl(path):
-    with open(path) as f:
-        return [json.loads(line) for line in f]
-
-
-def run_main(module, argv):
-    try:
-        return module.main(argv)
-    except SystemExit as e:
-        return e.code
 
 
 @pytest.mark.parametrize("module, argv, message", [
@@ -37,12 +24,7 @@ def run_main(module, argv):
     (picm, ["--beta", "-1"], "--beta must not be negative"),
 ])
 def test_bad_input_is_one_line_before_any_work(module, argv, message, capsys, monkeypatch):
-    built = []
-    monkeypatch.setattr(module, "make_envs", lambda *a, **k: built.append(1))
-    assert run_main(module, argv) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and message in err[0], err
-    assert not built
+    assert_one_line_error(module, argv, message, capsys, monkeypatch)
 
 
 @pytest.mark.parametrize("module", MODULES, ids=lambda m: m.__name__)
