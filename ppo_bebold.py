@@ -26,7 +26,7 @@ thesis found best for BeBold (Fig. 5.8): 16 envs x 128 steps = 2048 per update, 
 (512), 4 epochs, lr 1e-4, Adam eps 1e-5, gamma 0.99, GAE lambda 0.95, clip 0.2, value clipping,
 per-minibatch advantage normalisation, value coef 0.5, entropy 0.01, grad norm 0.5,
 ``--network lightweight`` (separate actor and critic MLPs 147 -> 64 -> 64; ReLU here, tanh in
-RAPID's code). ``--num-envs 1 --num-steps 128 --minibatch-size 32`` is the original T = 128.
+RAPID's code). ``--num-envs 1 --num-steps 128`` is the original T = 128 (minibatches follow: 4 of 32).
 
 ``--num-levels K`` trains on K fixed levels (every reset draws one of K seeds, Fig. 5.10).
 
@@ -122,8 +122,8 @@ class Args:
     """the discount factor gamma"""
     gae_lambda: float = 0.95
     """the lambda of the generalized advantage estimation"""
-    minibatch_size: int = 512
-    """the minibatch size (must divide num_envs * num_steps)"""
+    minibatch_size: Optional[int] = None
+    """the minibatch size (must divide num_envs * num_steps); default: a quarter of it, 4 minibatches as ch. 5"""
     update_epochs: int = 4
     """the K epochs to update the policy"""
     norm_adv: bool = True
@@ -460,6 +460,8 @@ def check_common_args(args):
 
 
 def check_args(args):
+    if args.minibatch_size is None and args.num_envs > 0 and args.num_steps > 0:
+        args.minibatch_size = max(1, args.num_envs * args.num_steps // 4)
     check_common_args(args)
     if args.beta_decay_smoothness <= 0:
         raise ConfigError(f"--beta-decay-smoothness must be positive, got {args.beta_decay_smoothness}")

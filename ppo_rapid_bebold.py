@@ -29,7 +29,8 @@ logged as off-policy updates per PPO update.
 Differences from RAPID's own code, and why
 - The PPO is ppo_bebold.py's: 16 envs x 128 steps = 2048 per update (the larger rollout of
   Figs. 5.8 and 5.9), 4 minibatches of 512. RAPID's original is 1 env x 128 steps with 4
-  minibatches of 32: ``--num-envs 1 --num-steps 128 --minibatch-size 32``. Its other PPO
+  minibatches of 32: ``--num-envs 1 --num-steps 128`` (the minibatch is a quarter of the batch
+  unless ``--minibatch-size`` says otherwise). Its other PPO
   settings are kept (lr 1e-4, Adam eps 1e-5, entropy 0.01, value clipping, per-minibatch
   advantage normalisation, separate actor/critic MLPs 147 -> 64 -> 64, ReLU here, tanh there).
 - The episodes that finish during a rollout are ranked into the buffer, and their BC steps
@@ -138,8 +139,8 @@ class Args:
     """the discount factor gamma"""
     gae_lambda: float = 0.95
     """the lambda of the generalized advantage estimation"""
-    minibatch_size: int = 512
-    """the minibatch size (must divide num_envs * num_steps)"""
+    minibatch_size: Optional[int] = None
+    """the minibatch size (must divide num_envs * num_steps); default: a quarter of it, 4 minibatches as ch. 5"""
     update_epochs: int = 4
     """the K epochs to update the policy"""
     norm_adv: bool = True
@@ -494,6 +495,8 @@ def check_common_args(args):
 
 
 def check_args(args):
+    if args.minibatch_size is None and args.num_envs > 0 and args.num_steps > 0:
+        args.minibatch_size = max(1, args.num_envs * args.num_steps // 4)
     check_common_args(args)
     if args.beta_decay_smoothness <= 0:
         raise ConfigError(f"--beta-decay-smoothness must be positive, got {args.beta_decay_smoothness}")

@@ -1,5 +1,7 @@
 """ppo_bebold.py and ppo_rapid_bebold.py as a user runs them: bad input, smoke runs, BC schedules,
 level reseeding, determinism and resume."""
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -150,3 +152,15 @@ def test_rapid_resume_carries_the_buffer_on(tmp_path, monkeypatch):
     assert after["update"] == 4 and after["buffer"]["next_episode"] > n_episodes
     assert after["offpolicy_total"] >= ckpt["offpolicy_total"]
     assert run_main(pr, first + ["--total-timesteps", "768", "--resume", str(path), "--im", "counts"]) == 2
+
+
+@pytest.mark.parametrize("module", [pb, pr])
+def test_the_original_single_env_rollout(module, tmp_path, monkeypatch):
+    # RAPID's own PPO: 1 env x 128 steps, 4 minibatches of 32 (derived, no --minibatch-size)
+    monkeypatch.chdir(tmp_path)
+    summary = run_main(module, ["--env", "MiniGrid-Empty-5x5-v0", "--num-envs", "1", "--num-steps", "128",
+                                "--total-timesteps", "256", "--run-name", "one", "--bc-batch-size", "8"]
+                       if module is pr else ["--env", "MiniGrid-Empty-5x5-v0", "--num-envs", "1", "--num-steps", "128",
+                                             "--total-timesteps", "256", "--run-name", "one"])
+    config = json.loads((tmp_path / "runs" / "one" / "config.json").read_text())
+    assert config["minibatch_size"] == 32 and summary["global_step"] == 256
