@@ -117,7 +117,7 @@ class Args:
     # Environment
     env_id: Annotated[str, tyro.conf.arg(aliases=("--env",))] = "MiniGrid-KeyCorridorS4R3-v0"
     """the MiniGrid environment id"""
-    total_timesteps: int = 10_000_000
+    total_timesteps: int = 20_000_000
     """total environment frames of the run"""
     num_envs: int = 16
     """the number of parallel environments"""
