@@ -7,9 +7,10 @@ A cell is the mean over seeds of the frames (in millions) at which the run's 100
 mean extrinsic return first reached the optimal return, with the frames at 95% of it in
 parentheses (thesis Tables 4.2 to 4.5). A mean needs every seed to have reached it; where
 one did not, the cell says "> budget" (budget in millions), keeping the 95% figure when all
-seeds reached that ("> 30 (29.96)", as Table 4.5 does). "[2/3 seeds]" marks a cell with
-fewer finished runs than the grid has seeds, and "-" one with none. Next to each env column
-stands the thesis's published cell, where benchmarks/thesis_results.json has it.
+seeds reached that ("> 30 (29.96)", as Table 4.5 does), and "[1/3 reached]" says how many
+did reach the optimal return. "[2/3 seeds]" marks a cell with fewer finished runs than the
+grid has seeds, and "-" one with none. Next to each env column stands the thesis's published
+cell, where benchmarks/thesis_results.json has it.
 """
 import argparse
 import csv
@@ -54,10 +55,13 @@ def cell(summaries, n_seeds):
         text = f"> {budget_s} ({p95_m:.2f})"
     else:
         text = f"> {budget_s}"
+    reached = sum(x is not None for x in opt)
+    if 0 < reached < len(summaries):
+        text += f" [{reached}/{len(summaries)} reached]"
     if len(summaries) < n_seeds:
         text += f" [{len(summaries)}/{n_seeds} seeds]"
     numbers = {"seeds": len(summaries), "budget_M": budget, "optimal_M": opt_m, "optimal95_M": p95_m,
-               "reached": sum(x is not None for x in opt), "per_seed_optimal_M": [None if x is None else x / 1e6 for x in opt]}
+               "reached": reached, "per_seed_optimal_M": [None if x is None else x / 1e6 for x in opt]}
     return text, numbers
 
 

@@ -180,7 +180,7 @@ def test_table_cells_reached_only_95_and_never(tmp_path):
     fake_run(tmp_path, "hand", "partial", env, 1, 300_000, 200_000)
     _, envs, rows = tables.build(grid, str(tmp_path), thesis_path=str(tmp_path / "none.json"))
     cells = {label: c[env][0] for label, c, _ in rows}
-    assert cells == {"reached": "0.60 (0.45)", "only95": "> 1 (0.70)", "never": "> 1", "partial": "0.30 (0.20) [1/3 seeds]",
+    assert cells == {"reached": "0.60 (0.45)", "only95": "> 1 (0.70) [1/2 reached]", "never": "> 1", "partial": "0.30 (0.20) [1/3 seeds]",
                      "missing": "-"}
     md = tables.markdown(*tables.build(grid, str(tmp_path), thesis_path=str(tmp_path / "none.json")))
     assert md.splitlines()[0] == "| experiment | MN7S4 |" and "| reached | 0.60 (0.45) |" in md
