@@ -580,6 +580,10 @@ class Embedding(nn.Module):
 
     default: the conv embedding, 3 x [Conv 3x3 s2 p1, 32 ch, ELU] -> 32 features;
     lightweight: MLP 147 -> 64 -> 64 (ReLU). Input: (B, 7, 7, 3) floats.
+    The IM networks keep PyTorch's default initialisation, not the actor-critic's orthogonal
+    one (gain sqrt 2): measured here on random MiniGrid transitions, the orthogonal init makes
+    ||phi(s') - phi(s)|| about 10x larger (1.2 against 0.13), and with beta = 0.05 RIDE's bonus
+    then swamps the extrinsic reward and the policy's entropy collapses within 200k frames.
     """
 
     def __init__(self, obs_shape, im_network="default"):
@@ -587,13 +591,14 @@ class Embedding(nn.Module):
         h, w, c = obs_shape
         self.conv = im_network == "default"
         if self.conv:
-            self.net = conv_embedding(c)
+            layers = []
+            for c_in in (c, 32, 32):
+                layers += [nn.Conv2d(c_in, 32, 3, stride=2, padding=1), nn.ELU()]
+            self.net = nn.Sequential(*layers, nn.Flatten())
             with torch.no_grad():
                 self.out_features = self.net(torch.zeros(1, c, h, w)).shape[1]
         else:
-            self.net = nn.Sequential(
-                nn.Flatten(), layer_init(nn.Linear(h * w * c, 64)), nn.ReLU(), layer_init(nn.Linear(64, 64)), nn.ReLU()
-            )
+            self.net = nn.Sequential(nn.Flatten(), nn.Linear(h * w * c, 64), nn.ReLU(), nn.Linear(64, 64), nn.ReLU())
             self.out_features = 64
 
     def forward(self, obs):
@@ -645,10 +650,8 @@ class Dynamics(nn.Module):
         self.phi = Embedding(obs_shape, im_network)
         k = self.phi.out_features
         self.n_actions = n_actions
-        self.forward_model = nn.Sequential(layer_init(nn.Linear(k + n_actions, 256)), nn.ReLU(),
-                                           layer_init(nn.Linear(256, k)))
-        self.inverse_model = nn.Sequential(layer_init(nn.Linear(2 * k, 256)), nn.ReLU(),
-                                           layer_init(nn.Linear(256, n_actions)))
+        self.forward_model = nn.Sequential(nn.Linear(k + n_actions, 256), nn.ReLU(), nn.Linear(256, k))
+        self.inverse_model = nn.Sequential(nn.Linear(2 * k, 256), nn.ReLU(), nn.Linear(256, n_actions))
 
     def predict(self, phi, actions):
         """The forward model's f(phi(s), a), the predicted phi(s')."""
