@@ -67,6 +67,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 import tyro
+from minigrid.core.constants import COLOR_TO_IDX, OBJECT_TO_IDX, STATE_TO_IDX
 from minigrid.wrappers import ImgObsWrapper
 
 
@@ -580,15 +581,22 @@ class Embedding(nn.Module):
 
     default: the conv embedding, 3 x [Conv 3x3 s2 p1, 32 ch, ELU] -> 32 features;
     lightweight: MLP 147 -> 64 -> 64 (ReLU). Input: (B, 7, 7, 3) floats.
-    The IM networks keep PyTorch's default initialisation, not the actor-critic's orthogonal
-    one (gain sqrt 2): measured here on random MiniGrid transitions, the orthogonal init makes
-    ||phi(s') - phi(s)|| about 10x larger (1.2 against 0.13), and with beta = 0.05 RIDE's bonus
-    then swamps the extrinsic reward and the policy's entropy collapses within 200k frames.
+
+    scale_input divides the view's codes by their channel's largest value (object 10, colour 5,
+    state 2), so the input lies in [0, 1]; the IM networks keep PyTorch's default
+    initialisation. Why: on raw codes with the actor-critic's orthogonal init,
+    ||phi(s') - phi(s)|| is about 1.2 on random MiniGrid transitions (0.13 with the default
+    init, 0.03 with both), and with beta = 0.05 RIDE's bonus then swamps the extrinsic reward:
+    measured here on MN7S4, the policy's entropy collapsed within 100k frames onto
+    bonus-farming and the return stayed 0 at 2.3M frames. RND standardises its input itself
+    (Eq. 3.7) and passes scale_input=False then.
     """
 
-    def __init__(self, obs_shape, im_network="default"):
+    def __init__(self, obs_shape, im_network="default", scale_input=True):
         super().__init__()
         h, w, c = obs_shape
+        top = [max(OBJECT_TO_IDX.values()), max(COLOR_TO_IDX.values()), max(STATE_TO_IDX.values())]
+        self.register_buffer("scale", torch.tensor(top if scale_input and c == 3 else [1.0] * c, dtype=torch.float32))
         self.conv = im_network == "default"
         if self.conv:
             layers = []
@@ -602,6 +610,7 @@ class Embedding(nn.Module):
             self.out_features = 64
 
     def forward(self, obs):
+        obs = obs / self.scale
         return self.net(obs.permute(0, 3, 1, 2) if self.conv else obs)
 
 

@@ -193,3 +193,17 @@ def test_im_network_choices_have_the_documented_sizes():
     im = pride.IntrinsicModule(OBS_SHAPE, 7, args_for(pride))
     assert im.dynamics.forward_model[0].in_features == 32 + 7 and im.dynamics.forward_model[0].out_features == 256
     assert im.dynamics.inverse_model[0].in_features == 64 and im.dynamics.inverse_model[-1].out_features == 7
+
+
+def test_embedding_scales_the_view_to_unit_range_and_rnd_standardises_instead():
+    e = pride.Embedding(OBS_SHAPE, "lightweight")
+    assert e.scale.tolist() == [10.0, 5.0, 2.0]  # minigrid's largest object, colour and state codes
+    x = torch.zeros(1, *OBS_SHAPE)
+    x[0, :, :, 0], x[0, :, :, 1], x[0, :, :, 2] = 10.0, 5.0, 2.0
+    seen = {}
+    e.net = nn.Sequential(nn.Flatten())
+    e.net.register_forward_pre_hook(lambda m, inp: seen.update(x=inp[0].clone()))
+    e(x)
+    assert torch.equal(seen["x"], torch.ones(1, *OBS_SHAPE))
+    assert prnd.IntrinsicModule(OBS_SHAPE, 7, args_for(prnd)).predictor.scale.tolist() == [1.0, 1.0, 1.0]
+    assert prnd.IntrinsicModule(OBS_SHAPE, 7, args_for(prnd, rnd_obs_norm=False)).target.scale.tolist() == [10.0, 5.0, 2.0]
