@@ -17,7 +17,7 @@ SMALL = ["--env", "MiniGrid-Empty-5x5-v0", "--num-envs", "4", "--num-steps", "32
 @pytest.mark.parametrize("module, argv, message", [
     (pb, ["--env", "MiniGrid-KeyCorridorS4R4-v1"], "did you mean"),
     (pb, ["--num-levels", "-1"], "--num-levels must not be negative"),
-    (pb, ["--num-envs", "3"], "not divisible by --minibatch-size"),
+    (pb, ["--num-envs", "3", "--minibatch-size", "512"], "not divisible by --minibatch-size"),
     (pr, ["--env", "MiniGrid-MultiRoom-N7-S9-v0"], "did you mean"),
     (pr, ["--bc-ratio", "4-1"], "--bc-ratio must look like 4:1"),
     (pr, ["--w1", "-0.1"], "--w1 must not be negative"),
