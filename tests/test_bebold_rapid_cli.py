@@ -164,3 +164,21 @@ def test_the_original_single_env_rollout(module, tmp_path, monkeypatch):
                                              "--total-timesteps", "256", "--run-name", "one"])
     config = json.loads((tmp_path / "runs" / "one" / "config.json").read_text())
     assert config["minibatch_size"] == 32 and summary["global_step"] == 256
+
+
+@pytest.mark.parametrize("extra", [
+    ["--im", "none"],
+    ["--im", "counts", "--w0", "0", "--w2", "0.01"],
+    ["--im", "counts-first", "--beta-schedule", "adaptive", "--count-key", "grid", "--env-workers", "0"],
+])
+def test_rapid_options_run(extra, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    summary = run_main(pr, SMALL + extra + ["--run-name", "o", "--bc-batch-size", "8"])
+    rows = read_jsonl(tmp_path / "runs" / "o" / "metrics.jsonl")
+    assert summary["global_step"] == 512
+    if extra[1] == "none":  # RAPID alone: no intrinsic reward at all
+        assert all(r["charts/intrinsic_reward"] == 0.0 for r in rows)
+    else:
+        assert rows[0]["charts/intrinsic_reward"] > 0
+    if "--w0" in extra:
+        assert rows[-1]["rapid/w0_S_ext"] == 0.0
