@@ -97,12 +97,15 @@ def curves(grid_path, workdir=".", out="."):
         ax.set_ylabel("mean extrinsic return (100 episodes)")
         ax.set_title(f"{grid['name']}: {SHORT.get(env_id, env_id)}")
         ax.legend(fontsize=7)
-        fig.tight_layout()
-        path = os.path.join(out, f"{grid['name']}__{SHORT.get(env_id, env_id)}.png")
-        fig.savefig(path, dpi=100)
-        plt.close(fig)
-        written.append(path)
+        written.append(save(fig, os.path.join(out, f"{grid['name']}__{SHORT.get(env_id, env_id)}.png")))
     return written
+
+
+def save(fig, path):
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)  # figures left open pile up over a big grid
+    return path
 
 
 def heatmaps(run_dir, out="."):
@@ -117,11 +120,7 @@ def heatmaps(run_dir, out="."):
         fig.colorbar(im, ax=ax)
         name = os.path.splitext(os.path.basename(path))[0]
         ax.set_title(name)
-        fig.tight_layout()
-        png = os.path.join(out, f"{name}.png")
-        fig.savefig(png, dpi=100)
-        plt.close(fig)
-        written.append(png)
+        written.append(save(fig, os.path.join(out, f"{name}.png")))
     return written
 
 
