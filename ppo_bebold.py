@@ -22,11 +22,16 @@ Reward (Sec. 5.2.2)
   ngu) and ``--divide-by-one-plus-beta`` work as in ppo_counts.py.
 
 PPO defaults as the RAPID/BeBold setup of ch. 5 (Sec. 5.3.2) with the larger rollout that the
-thesis found best for BeBold (Fig. 5.8): 16 envs x 128 steps = 2048 per update, 4 minibatches
-(512), 4 epochs, lr 1e-4, Adam eps 1e-5, gamma 0.99, GAE lambda 0.95, clip 0.2, value clipping,
-per-minibatch advantage normalisation, value coef 0.5, entropy 0.01, grad norm 0.5,
-``--network lightweight`` (separate actor and critic MLPs 147 -> 64 -> 64; ReLU here, tanh in
-RAPID's code). ``--num-envs 1 --num-steps 128`` is the original T = 128 (minibatches follow: 4 of 32).
+thesis found best for BeBold (Fig. 5.8): 16 envs x 128 steps = 2048 per update, 4 epochs, Adam
+eps 1e-5, gamma 0.99, GAE lambda 0.95, clip 0.2, value clipping, per-minibatch advantage
+normalisation, value coef 0.5, entropy 0.01, grad norm 0.5, ``--network lightweight`` (separate
+actor and critic MLPs 147 -> 64 -> 64; ReLU here, tanh in RAPID's code).
+Two settings differ from the thesis's 4 minibatches (512) and lr 1e-4: 16 minibatches (128) and
+lr 3e-4. Why: the larger rollout takes 16x fewer gradient steps per frame than T = 128, and with
+the thesis's values BeBold's mean return on MN7S8 was still 0.16 and 0.007 at 3M frames (seeds
+1, 2). Measured here on MN7S8, seed 1: lr 3e-4 alone reached 0.65 at 2.18M frames, lr 3e-4 with
+16 minibatches at 1.55M. ``--num-envs 1 --num-steps 128 --minibatch-size 32 --learning-rate
+1e-4`` is the original T = 128 setup (4 minibatches of 32).
 
 ``--num-levels K`` trains on K fixed levels (every reset draws one of K seeds, Fig. 5.10).
 
@@ -112,7 +117,7 @@ class Args:
     """train on K fixed levels: every reset draws one of K level seeds (0 = a new level each episode)"""
 
     # PPO
-    learning_rate: float = 1e-4
+    learning_rate: float = 3e-4
     """the learning rate of the optimizer"""
     anneal_lr: bool = False
     """if toggled, the learning rate decays linearly to 0"""
@@ -123,7 +128,7 @@ class Args:
     gae_lambda: float = 0.95
     """the lambda of the generalized advantage estimation"""
     minibatch_size: Optional[int] = None
-    """the minibatch size (must divide num_envs * num_steps); default: a quarter of it, 4 minibatches as ch. 5"""
+    """the minibatch size (must divide num_envs * num_steps); default: a 16th of it (128 of 2048)"""
     update_epochs: int = 4
     """the K epochs to update the policy"""
     norm_adv: bool = True
@@ -461,7 +466,7 @@ def check_common_args(args):
 
 def check_args(args):
     if args.minibatch_size is None and args.num_envs > 0 and args.num_steps > 0:
-        args.minibatch_size = max(1, args.num_envs * args.num_steps // 4)
+        args.minibatch_size = max(1, args.num_envs * args.num_steps // 16)
     check_common_args(args)
     if args.beta_decay_smoothness <= 0:
         raise ConfigError(f"--beta-decay-smoothness must be positive, got {args.beta_decay_smoothness}")

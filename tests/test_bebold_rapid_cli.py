@@ -156,14 +156,23 @@ def test_rapid_resume_carries_the_buffer_on(tmp_path, monkeypatch):
 
 @pytest.mark.parametrize("module", [pb, pr])
 def test_the_original_single_env_rollout(module, tmp_path, monkeypatch):
-    # RAPID's own PPO: 1 env x 128 steps, 4 minibatches of 32 (derived, no --minibatch-size)
+    # RAPID's own PPO: 1 env x 128 steps, 4 minibatches of 32. ppo_rapid_bebold derives them
+    # (a quarter of the batch); ppo_bebold's docstring gives the flags, as its default is 16.
     monkeypatch.chdir(tmp_path)
-    summary = run_main(module, ["--env", "MiniGrid-Empty-5x5-v0", "--num-envs", "1", "--num-steps", "128",
-                                "--total-timesteps", "256", "--run-name", "one", "--bc-batch-size", "8"]
-                       if module is pr else ["--env", "MiniGrid-Empty-5x5-v0", "--num-envs", "1", "--num-steps", "128",
-                                             "--total-timesteps", "256", "--run-name", "one"])
+    argv = ["--env", "MiniGrid-Empty-5x5-v0", "--num-envs", "1", "--num-steps", "128",
+            "--total-timesteps", "256", "--run-name", "one"]
+    argv += ["--bc-batch-size", "8"] if module is pr else ["--minibatch-size", "32", "--learning-rate", "1e-4"]
+    summary = run_main(module, argv)
     config = json.loads((tmp_path / "runs" / "one" / "config.json").read_text())
     assert config["minibatch_size"] == 32 and summary["global_step"] == 256
+
+
+@pytest.mark.parametrize("module, minibatch, lr", [(pb, 128, 3e-4), (pr, 512, 1e-4)])
+def test_default_minibatch_and_learning_rate(module, minibatch, lr):
+    # 16 x 128 = 2048 per update: ppo_bebold 16 minibatches, ppo_rapid_bebold the thesis's 4
+    args = module.Args()
+    module.check_args(args)
+    assert (args.minibatch_size, args.learning_rate) == (minibatch, lr)
 
 
 @pytest.mark.parametrize("extra", [
