@@ -28,11 +28,13 @@ logged as off-policy updates per PPO update.
 
 Differences from RAPID's own code, and why
 - The PPO is ppo_bebold.py's: 16 envs x 128 steps = 2048 per update (the larger rollout of
-  Figs. 5.8 and 5.9), 4 minibatches of 512. RAPID's original is 1 env x 128 steps with 4
-  minibatches of 32: ``--num-envs 1 --num-steps 128`` (the minibatch is a quarter of the batch
-  unless ``--minibatch-size`` says otherwise). Its other PPO
-  settings are kept (lr 1e-4, Adam eps 1e-5, entropy 0.01, value clipping, per-minibatch
-  advantage normalisation, separate actor/critic MLPs 147 -> 64 -> 64, ReLU here, tanh there).
+  Figs. 5.8 and 5.9), 16 minibatches of 128 and lr 3e-4 (the thesis: 4 of 512, lr 1e-4; see
+  ppo_bebold.py for why; measured here on MN7S8, seed 1, RAPID+BeBold reached 0.65 at 1.41M
+  frames with the thesis's values and at 1.03M with these). RAPID's original is 1 env x 128
+  steps with 4 minibatches of 32 and lr 1e-4: ``--num-envs 1 --num-steps 128 --minibatch-size
+  32 --learning-rate 1e-4``. Its other PPO settings are kept (Adam eps 1e-5, entropy 0.01,
+  value clipping, per-minibatch advantage normalisation, separate actor/critic MLPs
+  147 -> 64 -> 64, ReLU here, tanh there).
 - The episodes that finish during a rollout are ranked into the buffer, and their BC steps
   run, after the PPO update of that rollout, not mid-rollout: the policy must not change while
   PPO collects its data, or PPO's importance ratios would be against the wrong policy. The
@@ -129,7 +131,7 @@ class Args:
     """train on K fixed levels: every reset draws one of K level seeds (0 = a new level each episode)"""
 
     # PPO
-    learning_rate: float = 1e-4
+    learning_rate: float = 3e-4
     """the learning rate of the optimizer"""
     anneal_lr: bool = False
     """if toggled, the learning rate decays linearly to 0"""
@@ -140,7 +142,7 @@ class Args:
     gae_lambda: float = 0.95
     """the lambda of the generalized advantage estimation"""
     minibatch_size: Optional[int] = None
-    """the minibatch size (must divide num_envs * num_steps); default: a quarter of it, 4 minibatches as ch. 5"""
+    """the minibatch size (must divide num_envs * num_steps); default: a 16th of it (128 of 2048)"""
     update_epochs: int = 4
     """the K epochs to update the policy"""
     norm_adv: bool = True
@@ -496,7 +498,7 @@ def check_common_args(args):
 
 def check_args(args):
     if args.minibatch_size is None and args.num_envs > 0 and args.num_steps > 0:
-        args.minibatch_size = max(1, args.num_envs * args.num_steps // 4)
+        args.minibatch_size = max(1, args.num_envs * args.num_steps // 16)
     check_common_args(args)
     if args.beta_decay_smoothness <= 0:
         raise ConfigError(f"--beta-decay-smoothness must be positive, got {args.beta_decay_smoothness}")

@@ -156,23 +156,24 @@ def test_rapid_resume_carries_the_buffer_on(tmp_path, monkeypatch):
 
 @pytest.mark.parametrize("module", [pb, pr])
 def test_the_original_single_env_rollout(module, tmp_path, monkeypatch):
-    # RAPID's own PPO: 1 env x 128 steps, 4 minibatches of 32. ppo_rapid_bebold derives them
-    # (a quarter of the batch); ppo_bebold's docstring gives the flags, as its default is 16.
+    # RAPID's own PPO, with the flags the docstrings give: 1 env x 128 steps, 4 minibatches of 32
     monkeypatch.chdir(tmp_path)
-    argv = ["--env", "MiniGrid-Empty-5x5-v0", "--num-envs", "1", "--num-steps", "128",
-            "--total-timesteps", "256", "--run-name", "one"]
-    argv += ["--bc-batch-size", "8"] if module is pr else ["--minibatch-size", "32", "--learning-rate", "1e-4"]
-    summary = run_main(module, argv)
+    argv = ["--env", "MiniGrid-Empty-5x5-v0", "--num-envs", "1", "--num-steps", "128", "--minibatch-size", "32",
+            "--learning-rate", "1e-4", "--total-timesteps", "256", "--run-name", "one"]
+    summary = run_main(module, argv + (["--bc-batch-size", "8"] if module is pr else []))
     config = json.loads((tmp_path / "runs" / "one" / "config.json").read_text())
-    assert config["minibatch_size"] == 32 and summary["global_step"] == 256
+    assert config["minibatch_size"] == 32 and config["learning_rate"] == 1e-4 and summary["global_step"] == 256
 
 
-@pytest.mark.parametrize("module, minibatch, lr", [(pb, 128, 3e-4), (pr, 512, 1e-4)])
-def test_default_minibatch_and_learning_rate(module, minibatch, lr):
-    # 16 x 128 = 2048 per update: ppo_bebold 16 minibatches, ppo_rapid_bebold the thesis's 4
+@pytest.mark.parametrize("module", [pb, pr])
+def test_default_minibatch_and_learning_rate(module):
+    # 16 x 128 = 2048 per update in 16 minibatches of 128, lr 3e-4 (both scripts' docstrings say why)
     args = module.Args()
     module.check_args(args)
-    assert (args.minibatch_size, args.learning_rate) == (minibatch, lr)
+    assert (args.minibatch_size, args.learning_rate) == (128, 3e-4)
+    args = module.Args(num_envs=4, num_steps=32)
+    module.check_args(args)
+    assert args.minibatch_size == 8
 
 
 @pytest.mark.parametrize("extra", [
