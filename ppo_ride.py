@@ -179,6 +179,8 @@ class Args:
     """weight of the forward model's MSE in the embedding loss"""
     inverse_coef: float = 0.1
     """weight of the inverse model's cross-entropy in the embedding loss"""
+    int_reward_norm: bool = False
+    """if toggled, r_int is divided by the running std of the discounted intrinsic return (Eq. 3.6)"""
 
 
 # [shared:env] -------------------------------------------------------------------------------
@@ -645,6 +647,58 @@ def im_step(module, optimizer, loss, max_grad_norm):
     return loss.item()
 
 
+class RunningMeanStd:
+    """Running mean and variance over batches (the parallel update of Chan et al.)."""
+
+    def __init__(self, shape=(), epsilon=1e-4):
+        self.mean = np.zeros(shape, dtype=np.float64)
+        self.var = np.ones(shape, dtype=np.float64)
+        self.count = epsilon
+
+    def update(self, x):
+        x = np.asarray(x, dtype=np.float64)
+        batch_mean, batch_var, batch_count = x.mean(axis=0), x.var(axis=0), x.shape[0]
+        delta = batch_mean - self.mean
+        total = self.count + batch_count
+        self.mean = self.mean + delta * batch_count / total
+        m2 = self.var * self.count + batch_var * batch_count + delta ** 2 * self.count * batch_count / total
+        self.var = m2 / total
+        self.count = total
+
+    def state_dict(self):
+        return {"mean": self.mean, "var": self.var, "count": self.count}
+
+    def load_state_dict(self, state):
+        self.mean, self.var, self.count = state["mean"], state["var"], state["count"]
+
+
+class IntrinsicReturnNorm:
+    """Eq. 3.6: r_int / sigma(G_int). G_int is the discounted intrinsic return run forward in time
+    in each env, G_t = gamma * G_{t-1} + r_t, never reset (the intrinsic stream is not episodic,
+    as in OpenAI's RND); sigma is the running std of every G_t seen so far."""
+
+    def __init__(self, num_envs, gamma):
+        self.gamma = gamma
+        self.G = np.zeros(num_envs, dtype=np.float64)
+        self.rms = RunningMeanStd()
+
+    def __call__(self, r_int):
+        """r_int: (T, N), time first. Returns r_int / sqrt(var(G))."""
+        G = np.empty(r_int.shape, dtype=np.float64)
+        for t in range(r_int.shape[0]):  # forward in time, each env on its own
+            self.G = self.gamma * self.G + r_int[t]
+            G[t] = self.G
+        self.rms.update(G.reshape(-1))
+        return r_int / np.sqrt(self.rms.var + 1e-8)
+
+    def state_dict(self):
+        return {"G": self.G, "rms": self.rms.state_dict()}
+
+    def load_state_dict(self, state):
+        self.G = state["G"]
+        self.rms.load_state_dict(state["rms"])
+
+
 # [/shared:im] -------------------------------------------------------------------------------
 
 
@@ -690,12 +744,13 @@ class IntrinsicModuleBase(nn.Module):
         self.optimizer = torch.optim.Adam(self.dynamics.parameters(), lr=args.im_learning_rate)
         self.max_grad_norm = args.im_max_grad_norm
         self.forward_coef, self.inverse_coef = args.forward_coef, args.inverse_coef
+        self.return_norm = IntrinsicReturnNorm(args.num_envs, args.gamma) if args.int_reward_norm else None
 
     def setup(self, args, run_dir):
-        """Nothing to initialise: unlike RND, the thesis normalises neither inputs nor bonuses here."""
+        """Nothing to initialise: the inputs are scaled to [0, 1] by the embedding itself."""
 
     def normalize(self, r_int):
-        return r_int
+        return self.return_norm(r_int) if self.return_norm is not None else r_int
 
     def update(self, obs, next_obs, actions):
         forward_loss, inverse_loss = self.dynamics.losses(obs, next_obs, actions)
@@ -704,10 +759,13 @@ class IntrinsicModuleBase(nn.Module):
                 "losses/forward_loss": forward_loss.item(), "losses/inverse_loss": inverse_loss.item()}
 
     def extra_state(self):
-        return {"optimizer": self.optimizer.state_dict()}
+        return {"optimizer": self.optimizer.state_dict(),
+                "return_norm": self.return_norm.state_dict() if self.return_norm is not None else None}
 
     def load_extra_state(self, state):
         self.optimizer.load_state_dict(state["optimizer"])
+        if self.return_norm is not None:
+            self.return_norm.load_state_dict(state["return_norm"])
 
 
 # [/shared:dynamics] -------------------------------------------------------------------------

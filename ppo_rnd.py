@@ -652,10 +652,6 @@ def im_step(module, optimizer, loss, max_grad_norm):
     return loss.item()
 
 
-# [/shared:im] -------------------------------------------------------------------------------
-
-
-# Intrinsic motivation: Random Network Distillation --------------------------------------------
 class RunningMeanStd:
     """Running mean and variance over batches (the parallel update of Chan et al.)."""
 
@@ -708,6 +704,10 @@ class IntrinsicReturnNorm:
         self.rms.load_state_dict(state["rms"])
 
 
+# [/shared:im] -------------------------------------------------------------------------------
+
+
+# Intrinsic motivation: Random Network Distillation --------------------------------------------
 class IntrinsicModule(nn.Module):
     """RND: r_int(s') = mean_k (f_hat(s')_k - f(s')_k)^2, f a fixed random target and f_hat a
     predictor of the same architecture (--im-network), trained to match f on visited states."""

@@ -207,3 +207,15 @@ def test_embedding_scales_the_view_to_unit_range_and_rnd_standardises_instead():
     assert torch.equal(seen["x"], torch.ones(1, *OBS_SHAPE))
     assert prnd.IntrinsicModule(OBS_SHAPE, 7, args_for(prnd)).predictor.scale.tolist() == [1.0, 1.0, 1.0]
     assert prnd.IntrinsicModule(OBS_SHAPE, 7, args_for(prnd, rnd_obs_norm=False)).target.scale.tolist() == [10.0, 5.0, 2.0]
+
+
+@pytest.mark.parametrize("module", [pride, picm])
+def test_ride_and_icm_can_normalise_the_bonus_by_the_intrinsic_return(module):
+    r = np.array([[1.0, 2.0], [3.0, 4.0]])
+    off = module.IntrinsicModule(OBS_SHAPE, 7, args_for(module))
+    assert off.normalize(r) is r  # the thesis's default: no normalisation
+    on = module.IntrinsicModule(OBS_SHAPE, 7, args_for(module, int_reward_norm=True, gamma=0.5))
+    # G runs forward per env: [1, 2], then [0.5 + 3, 1 + 4]; sigma is the std of all four
+    sigma = np.std([1.0, 2.0, 3.5, 5.0])
+    assert on.normalize(r) == pytest.approx(r / sigma, rel=1e-4)
+    assert on.extra_state()["return_norm"]["G"].tolist() == [3.5, 5.0]
