@@ -13,6 +13,16 @@ Intrinsic reward (RIDE)
   for actions that have an impact; the episodic count stops the agent from farming it by
   going back and forth. Default ``--episodic-scaling ep`` (Eq. 4.4).
 
+Bonus normalisation (``--int-reward-norm``, on by default; the thesis's ch. 4 code has none)
+    r_int_t / sigma(G_int),   G_int the discounted intrinsic return       (Eq. 3.6, as ppo_rnd.py)
+  Why: the embedding's scale is free, and it grows once the policy turns nearly deterministic
+  (the inverse model then fits better). Measured here on KeyCorridorS3R3 without it, the raw
+  bonus grew from under 0.1 to about 1 per step within 0.5M frames once the return passed
+  0.75; farming it through the 1/sqrt(N_ep) bonus of revisits then paid more than the goal, and
+  seeds 1 and 3 collapsed to a return of 0 after peaking at 0.84 and 0.80 (seed 2 reached 0.9
+  first, then collapsed too).
+  Dividing by sigma(G_int) keeps the bonus at the scale it starts with (~0.05).
+
 Episodic scaling (``--episodic-scaling``, Sec. 4.2.2), per-env episodic counts N_ep of s'
     none : r_int_t
     ep   : r_int_t / sqrt(N_ep(s_{t+1}))                       (Eq. 4.4)
@@ -179,7 +189,7 @@ class Args:
     """weight of the forward model's MSE in the embedding loss"""
     inverse_coef: float = 0.1
     """weight of the inverse model's cross-entropy in the embedding loss"""
-    int_reward_norm: bool = False
+    int_reward_norm: bool = True
     """if toggled, r_int is divided by the running std of the discounted intrinsic return (Eq. 3.6)"""
 
 

@@ -212,8 +212,9 @@ def test_embedding_scales_the_view_to_unit_range_and_rnd_standardises_instead():
 @pytest.mark.parametrize("module", [pride, picm])
 def test_ride_and_icm_can_normalise_the_bonus_by_the_intrinsic_return(module):
     r = np.array([[1.0, 2.0], [3.0, 4.0]])
-    off = module.IntrinsicModule(OBS_SHAPE, 7, args_for(module))
-    assert off.normalize(r) is r  # the thesis's default: no normalisation
+    off = module.IntrinsicModule(OBS_SHAPE, 7, args_for(module, int_reward_norm=False))
+    assert off.normalize(r) is r  # the thesis's ch. 4 code: no normalisation
+    assert module.Args().int_reward_norm == (module is pride)  # on for RIDE (its docstring says why)
     on = module.IntrinsicModule(OBS_SHAPE, 7, args_for(module, int_reward_norm=True, gamma=0.5))
     # G runs forward per env: [1, 2], then [0.5 + 3, 1 + 4]; sigma is the std of all four
     sigma = np.std([1.0, 2.0, 3.5, 5.0])
