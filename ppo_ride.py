@@ -21,7 +21,9 @@ Bonus normalisation (``--int-reward-norm``, on by default; the thesis's ch. 4 co
   0.75; farming it through the 1/sqrt(N_ep) bonus of revisits then paid more than the goal, and
   seeds 1 and 3 collapsed to a return of 0 after peaking at 0.84 and 0.80 (seed 2 reached 0.9
   first, then collapsed too).
-  Dividing by sigma(G_int) keeps the bonus at the scale it starts with (~0.05).
+  Dividing by sigma(G_int) keeps the bonus at the scale it starts with (0.02 to 0.06 per step
+  measured, while the raw distance still grew to ~1); then all three seeds reached 0.9 on
+  KS3R3 within 7M frames and none collapsed.
 
 Episodic scaling (``--episodic-scaling``, Sec. 4.2.2), per-env episodic counts N_ep of s'
     none : r_int_t
