@@ -1080,7 +1080,7 @@ def train(args):
     ckpt = torch.load(args.resume, weights_only=False) if args.resume else None
     if ckpt is not None:
         for key in ("env_id", "num_envs", "num_steps", "network", "im_network", "beta_schedule",
-                    "episodic_scaling", "count_key", "num_levels"):
+                    "episodic_scaling", "count_key", "num_levels", "int_reward_norm"):
             if ckpt["args"][key] != getattr(args, key):
                 raise ConfigError(f"--resume: the checkpoint has {key}={ckpt['args'][key]!r}, this run {getattr(args, key)!r}")
         run_dir = os.path.dirname(os.path.abspath(args.resume))

@@ -94,3 +94,14 @@ def test_rnd_resume_carries_the_module_and_its_statistics_on(tmp_path, monkeypat
     assert after["im_extra"]["return_norm"]["rms"]["count"] > ckpt["im_extra"]["return_norm"]["rms"]["count"]
     assert not torch.equal(after["im"]["predictor.net.0.weight"], ckpt["im"]["predictor.net.0.weight"])
     assert run_main(prnd, first + ["--total-timesteps", "768", "--resume", str(path), "--im-network", "lightweight"]) == 2
+
+
+def test_ride_resume_carries_the_bonus_normaliser_and_refuses_a_switch(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    first = SMALL[:-4] + ["--save-model", "--checkpoint-interval", "2", "--run-name", "r", "--progress-interval", "1000"]
+    run_main(pride, first + ["--total-timesteps", "256"])
+    path = tmp_path / "runs" / "r" / "checkpoint.pt"
+    before = torch.load(path, weights_only=False)["im_extra"]["return_norm"]["rms"]["count"]
+    run_main(pride, first + ["--total-timesteps", "512", "--resume", str(path)])
+    assert torch.load(path, weights_only=False)["im_extra"]["return_norm"]["rms"]["count"] > before
+    assert run_main(pride, first + ["--total-timesteps", "768", "--resume", str(path), "--no-int-reward-norm"]) == 2
