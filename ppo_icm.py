@@ -24,6 +24,10 @@ Reward (Eq. 2.25), beta = 0.05 (thesis ch. 4)
   ``--beta-schedule`` static | parametric (Eq. 4.7) | adaptive (Eq. 4.8/4.9) | ngu and
   ``--divide-by-one-plus-beta`` work as in ppo_counts.py. One value head, one GAE (Eq. 2.18).
 
+``--int-reward-norm`` divides the bonus by the running std of the intrinsic return (Eq. 3.6), as
+ppo_ride.py does by default. Off here: the thesis's code has none, and ICM met its MN7S4 target
+without it (3 of 3 seeds).
+
 When the IM module learns: the rollout's bonuses are computed in one batch when the rollout
 ends, by the module as it is then; after the PPO update the module takes ``--im-epochs`` (1)
 gradient steps on the whole rollout (num_envs x num_steps = 2048 transitions, one batch), with

@@ -52,13 +52,15 @@ def test_default_episodic_scaling_per_method():
     (prnd, ["--no-rnd-obs-norm", "--no-int-reward-norm", "--beta-schedule", "parametric"]),
     (pride, ["--im-network", "lightweight", "--beta-schedule", "adaptive", "--count-key", "grid", "--env-workers", "0"]),
     (picm, ["--beta-schedule", "ngu", "--episodic-scaling", "ep", "--im-epochs", "2"]),
+    (pride, ["--no-int-reward-norm"]),
+    (picm, ["--int-reward-norm"]),
 ])
 def test_options_run(module, extra, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     summary = run_main(module, SMALL + extra + ["--run-name", "o"])
     rows = read_jsonl(tmp_path / "runs" / "o" / "metrics.jsonl")
     assert summary["global_step"] == 512 and len(rows) == 4
-    if "--no-int-reward-norm" in extra:  # the bonus is the raw error
+    if module is prnd and "--no-int-reward-norm" in extra:  # the bonus is the raw error
         assert rows[0]["charts/intrinsic_reward"] == pytest.approx(rows[0]["charts/intrinsic_reward_raw"], rel=1e-5)
 
 
