@@ -1,0 +1,1189 @@
+"""PPO for two heterogeneous agents with a centralized critic and curiosity on ViZDoom (thesis ch. 3).
+
+Thesis: A. Andres, "Intrinsic motivation for sample efficiency in RL" (2023), chapter 3
+(Sections 3.3 and 3.4). One file, CleanRL style.
+
+Two agents learn the same modified "My Way Home" map in their own copies of the game. The
+skilled agent has one more action than the non-skilled one: crouch + forward (Setups 1, 2: a
+low corridor) or USE (Setup 3: a door). Both use the same buttons; only the action tables differ.
+
+Advantages (Eq. 3.2), one GAE per stream, gamma 0.99 for both, lambda 0.95
+    A = A_ext + beta * A_int,   beta = 1/3
+Critic (``--critic``)
+    independent : one critic per agent, V_ext(s) and V_int(s)
+    centralized : one critic for both agents with Q(s, a) over the union of actions, and
+                  V_x(s) = sum_{a in A_x} pi_x(a|s) Q(s, a)                        (Eq. 3.3)
+                  L = mean (Q(s_t, a_t) - Q_hat_t)^2                             (Eq. 3.4)
+                  one optimisation step on each agent's batch
+    uvfa        : centralized, conditioned on the agent id and the previous action, with an
+                  LSTM(128) (Eq. 3.5, Table 3.1)
+Curiosity (``--curiosity none|independent|centralized``, ``--curiosity-type counts|rnd``)
+    counts : r_int = 1/sqrt(N(key)); key = the agent's cell in a 30 x 26 grid over the map
+             after the step, or (cell before the step, action) with ``--curiosity-input state-action``
+    rnd    : ||f(o') - f_target(o')||^2 on the newest frame, input standardised and clipped to
+             [-5, 5] (Eq. 3.7)
+    every intrinsic reward is divided by the running std of the intrinsic return (Eq. 3.6).
+    Centralized: one module fed by both agents. ``--tree-filter`` (Sec. 3.3.2.2): experiences of
+    the skilled agent from the start of its episode up to its last step that the non-skilled
+    agent cannot reproduce do not update the non-skilled agent's view of the counts. The oracle
+    reads the game state: Setups 1, 2: the agent stands inside the low section; Setup 3: the
+    door sector's ceiling rises during the step (the agent opened it). To filter from the
+    episode start, the skilled agent's experiences reach the non-skilled view when its episode
+    ends.
+
+Presets (``--config``, Table 3.2): PPO, IC_IC, IC_CC, CC_IC, CC_CC_sh, CC_CC_sh_action,
+CC_CC_sh_action_filter (default). As in the thesis's two case studies, a centralized critic is
+``uvfa`` with counts in Setup 3 and ``centralized`` with RND in Setups 1 and 2. Explicit flags
+override a preset.
+
+Environment: the stock my_way_home.wad with a corridor carved in (built on first use into
+``--map-dir``), 42x42 grayscale frames in [0, 1], 4 stacked, action repeat 4, reward 1 at the
+goal and no living reward; the episode cap is a truncation (bootstrapped), the goal a terminal.
+
+Usage:
+    python ppo_hetero_centralized.py --setup 3 --spawn dense
+"""
+
+import json
+import math
+import os
+import random
+import re
+import signal
+import struct
+import sys
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Literal, Optional
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import tyro
+import vizdoom
+
+PRESETS = {
+    # name: (critic, curiosity, curiosity input, tree filter); "central" resolves per setup
+    "PPO": ("independent", "none", "state", False),
+    "IC_IC": ("independent", "independent", "state", False),
+    "IC_CC": ("independent", "centralized", "state", False),
+    "CC_IC": ("central", "independent", "state", False),
+    "CC_CC_sh": ("central", "centralized", "state", False),
+    "CC_CC_sh_action": ("central", "centralized", "state-action", False),
+    "CC_CC_sh_action_filter": ("central", "centralized", "state-action", True),
+}
+AGENTS = ("skilled", "non_skilled")
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment (part of the run name)"""
+    run_name: Optional[str] = None
+    """the run folder's name under runs/; default setup{S}_{spawn}__{config}__{seed}__{unix time}"""
+    seed: int = 1
+    """seed of python, numpy, torch and the games (env i of agent k: seed + 10000 * (k * n + i))"""
+    torch_threads: int = 1
+    """torch threads (0 = torch's default)"""
+    track: bool = False
+    """if toggled, the run is tracked with Weights and Biases (works with WANDB_MODE=offline)"""
+    wandb_project_name: str = "im-sample-efficiency"
+    """the wandb project name"""
+    wandb_entity: Optional[str] = None
+    """the entity (team) of the wandb project"""
+    save_model: bool = False
+    """if toggled, a checkpoint is written every --checkpoint-interval updates and at the end"""
+    checkpoint_interval: int = 100
+    """updates between two checkpoints (with --save-model)"""
+    progress_interval: float = 10.0
+    """seconds between two progress lines"""
+    save_images: bool = True
+    """if toggled, the visitation, value-difference and advantage maps are also saved as PNG"""
+
+    # Environment
+    setup: Literal[1, 2, 3] = 3
+    """1, 2: a low corridor that only crouching passes (two placements); 3: a door that opens with USE"""
+    spawn: Literal["dense", "sparse", "very-sparse"] = "dense"
+    """start spot: dense = one of 17 random spots, sparse = the start room, very-sparse = the far alcove"""
+    max_episode_steps: Optional[int] = None
+    """agent steps before an episode is truncated; default 2100 (Setups 1, 2) or 2600 (Setup 3)"""
+    num_envs_per_agent: Optional[int] = None
+    """games each agent plays at once; default 3 for Setup 3, 1 for Setups 1 and 2 (thesis)"""
+    frame_skip: int = 4
+    """action repeat"""
+    map_dir: Optional[str] = None
+    """where the modified WADs are built; default ~/.cache/ppo_hetero_centralized"""
+
+    # Algorithm
+    config: Literal[tuple(PRESETS)] = "CC_CC_sh_action_filter"
+    """a preset of Table 3.2; the four flags below override it"""
+    critic: Optional[Literal["independent", "centralized", "uvfa"]] = None
+    """independent V critics, one centralized Q critic (Eq. 3.3, 3.4), or the UVFA/LSTM one (Eq. 3.5)"""
+    curiosity: Optional[Literal["none", "independent", "centralized"]] = None
+    """no intrinsic reward, one module per agent, or one shared module"""
+    curiosity_input: Optional[Literal["state", "state-action"]] = None
+    """counts key: the cell after the step, or (cell before the step, action)"""
+    tree_filter: Optional[bool] = None
+    """if toggled, non-reproducible skilled experiences do not update the non-skilled agent's counts"""
+    curiosity_type: Optional[Literal["counts", "rnd"]] = None
+    """visitation counts over map cells, or RND; default counts in Setup 3, rnd in Setups 1, 2"""
+    curiosity_off_after_episodes: Optional[int] = None
+    """beta = 0 for an agent after this many of its episodes (the thesis's _1000, _3000)"""
+    beta: float = 1.0 / 3.0
+    """weight of the intrinsic advantage (Eq. 3.2)"""
+    total_episodes: int = 6000
+    """training stops when both agents have finished this many episodes"""
+    total_timesteps: Optional[int] = None
+    """or when both agents have taken this many steps (each)"""
+    num_steps: int = 50
+    """rollout length per env"""
+    learning_rate: float = 1e-4
+    """Adam learning rate of actors, critics and RND predictors"""
+    update_epochs: int = 4
+    """PPO epochs per rollout"""
+    clip_coef: float = 0.2
+    """the surrogate clipping coefficient"""
+    ent_coef: float = 0.01
+    """coefficient of the entropy bonus"""
+    max_grad_norm: float = 1.0
+    """gradient-norm clipping of every network"""
+    gamma: float = 0.99
+    """discount of both streams"""
+    gae_lambda: float = 0.95
+    """GAE lambda of both streams"""
+    rnd_features: int = 512
+    """RND output size"""
+    obs_norm_init_steps: int = 50
+    """random steps per env that initialise the RND input statistics"""
+
+
+# Maps ----------------------------------------------------------------------------------------
+STOCK_WAD = os.path.join(os.path.dirname(vizdoom.__file__), "scenarios", "my_way_home.wad")
+STAND_CEILING, LOW_CEILING = 128, 40  # standing needs >= 56 units of headroom, crouched >= 28
+# spawn: (first map spot tid, number of spots) the map's ENTER script draws the start from
+SPAWNS = {"dense": (10, 17), "sparse": (10, 1), "very-sparse": (15, 1)}
+# Corridors: boxes (x0, x1, y0, y1, kind) laid end to end; "open" has the rooms' height, "low"
+# a ceiling that only a crouching agent passes, "door" a door that opens with USE. Only a
+# 64-unit section is low: crouched movement is half speed, and a long low corridor would not
+# be a shortcut.
+CORRIDORS = {
+    # middle-right room -> right room, which are far apart on the normal route
+    1: [(768, 832, -208, -144, "open"), (832, 896, -208, -144, "low"), (896, 960, -208, -144, "open")],
+    # bottom room's east wall -> under the goal alcove, into it through its south wall
+    2: [(544, 736, -480, -416, "open"), (736, 800, -480, -416, "low"), (800, 1056, -480, -416, "open")],
+    3: [(768, 856, -208, -144, "open"), (856, 872, -208, -144, "door"), (872, 960, -208, -144, "open")],
+}
+MAP_X0, MAP_Y0, CELL = 160.0, -704.0, 32.0  # map bounds x 160..1120, y -704..128: 30 x 26 cells
+GRID = (30, 26)
+GOAL_XY = (1040.0, -352.0)
+
+
+def read_wad(path):
+    """The lumps of a WAD as a list of (name, bytes), in directory order."""
+    data = open(path, "rb").read()
+    count, offset = struct.unpack_from("<4xii", data)
+    lumps = []
+    for i in range(count):
+        pos, size, name = struct.unpack_from("<ii8s", data, offset + 16 * i)
+        lumps.append((name.rstrip(b"\0").decode(), data[pos:pos + size]))
+    return lumps
+
+
+def write_wad(path, lumps):
+    body, directory, pos = b"", b"", 12
+    for name, data in lumps:
+        directory += struct.pack("<ii8s", pos, len(data), name.encode())
+        body += data
+        pos += len(data)
+    tmp = f"{path}.{os.getpid()}.tmp"
+    with open(tmp, "wb") as f:
+        f.write(struct.pack("<4sii", b"PWAD", len(lumps), pos) + body + directory)
+    os.replace(tmp, path)  # parallel runs may build the same map
+
+
+class UdmfMap:
+    """A UDMF TEXTMAP as lists of blocks, each a dict of the raw value strings."""
+
+    KINDS = ("thing", "vertex", "linedef", "sidedef", "sector")
+
+    def __init__(self, text):
+        self.namespace = re.search(r'namespace\s*=\s*"(\w+)"', text).group(1)
+        self.blocks = {kind: [] for kind in self.KINDS}
+        for kind, body in re.findall(r"(\w+)\s*(?://[^\n]*)?\s*\{([^}]*)\}", text):
+            self.blocks[kind].append(dict(re.findall(r"(\w+)\s*=\s*([^;]+?)\s*;", body)))
+        self.vertices, self.lines = self.blocks["vertex"], self.blocks["linedef"]
+        self.sides, self.sectors = self.blocks["sidedef"], self.blocks["sector"]
+
+    def text(self):
+        out = [f'namespace = "{self.namespace}";']
+        for kind in self.KINDS:
+            for i, block in enumerate(self.blocks[kind]):
+                out.append(f"{kind} // {i}\n{{\n" + "".join(f"{k} = {v};\n" for k, v in block.items()) + "}\n")
+        return "\n".join(out) + "\n"
+
+    def xy(self, v):
+        return float(self.vertices[v]["x"]), float(self.vertices[v]["y"])
+
+    def ends(self, line):
+        return self.xy(int(self.lines[line]["v1"])), self.xy(int(self.lines[line]["v2"]))
+
+    def vertex(self, x, y):
+        for i in range(len(self.vertices)):
+            if self.xy(i) == (x, y):
+                return i
+        self.vertices.append({"x": f"{x:.3f}", "y": f"{y:.3f}"})
+        return len(self.vertices) - 1
+
+    def side(self, sector, **textures):
+        self.sides.append({"sector": str(sector), **{k: f'"{v}"' for k, v in textures.items()}})
+        return len(self.sides) - 1
+
+    def split(self, line, x, y):
+        """Split a linedef at (x, y) inside it; the second half gets copies of its sides (a
+        sidedef used by two lines makes the engine crash)."""
+        new = dict(self.lines[line])
+        new["v1"] = self.lines[line]["v2"] = str(self.vertex(x, y))
+        for key in ("sidefront", "sideback"):
+            if key in new:
+                self.sides.append(dict(self.sides[int(new[key])]))
+                new[key] = str(len(self.sides) - 1)
+        self.lines.append(new)
+        return len(self.lines) - 1
+
+
+def on_segment(p, a, b):
+    """Where p lies on the axis-aligned segment a->b (0 at a, 1 at b), or None when off it."""
+    if a[0] == b[0] == p[0] and min(a[1], b[1]) <= p[1] <= max(a[1], b[1]):
+        return (p[1] - a[1]) / (b[1] - a[1])
+    if a[1] == b[1] == p[1] and min(a[0], b[0]) <= p[0] <= max(a[0], b[0]):
+        return (p[0] - a[0]) / (b[0] - a[0])
+    return None
+
+
+def add_corridor(m, boxes, wall="STARTAN2", door="BIGDOOR2"):
+    """Carve axis-aligned boxes (one sector each) into the void around the rooms. A box edge on
+    a room's one-sided wall becomes a two-sided line into that room, an edge shared by two boxes
+    a two-sided line between them, any other edge a new wall. Returns the boxes' sectors."""
+    first = len(m.sectors)
+    for x0, x1, y0, y1, kind in boxes:
+        sector = {**m.sectors[0], "heightceiling": str({"open": STAND_CEILING, "low": LOW_CEILING, "door": 0}[kind])}
+        if kind == "door":
+            sector["id"] = "1"  # the tag that the door lines open
+        m.sectors.append(sector)
+    done = set()
+    for b, (x0, x1, y0, y1, kind) in enumerate(boxes):
+        corners = [(x0, y0), (x1, y0), (x1, y1), (x0, y1)]  # counter-clockwise: box on the left
+        for k in range(4):
+            a, c = corners[k], corners[(k + 1) % 4]
+            cuts = {0.0, 1.0}
+            points = [p for o, (u0, u1, w0, w1, _) in enumerate(boxes) if o != b
+                      for p in ((u0, w0), (u1, w0), (u1, w1), (u0, w1))]
+            points += [p for li, line in enumerate(m.lines) if "sideback" not in line for p in m.ends(li)]
+            cuts |= {t for t in (on_segment(p, a, c) for p in points) if t is not None}
+            cuts = sorted(cuts)
+            for t0, t1 in zip(cuts, cuts[1:]):
+                p = (a[0] + t0 * (c[0] - a[0]), a[1] + t0 * (c[1] - a[1]))
+                q = (a[0] + t1 * (c[0] - a[0]), a[1] + t1 * (c[1] - a[1]))
+                if frozenset((p, q)) not in done:
+                    done.add(frozenset((p, q)))
+                    _place_segment(m, p, q, first + b, boxes, first, kind, wall, door)
+    return list(range(first, len(m.sectors)))
+
+
+def _place_segment(m, p, q, sector, boxes, first, kind, wall, door):
+    """One piece p->q of a box's edge (the box on its left): a portal into a room, a line to the
+    neighbouring box, or a wall. Lines run q->p so that the box is on their front (right) side."""
+    mid = ((p[0] + q[0]) / 2, (p[1] + q[1]) / 2)
+    for li in range(len(m.lines)):  # a room's wall under the piece: cut it down to it, open it
+        if "sideback" in m.lines[li] or on_segment(mid, *m.ends(li)) is None:
+            continue
+        for point in (p, q):
+            if 0 < on_segment(point, *m.ends(li)) < 1:
+                right = m.split(li, *point)
+                if on_segment(mid, *m.ends(right)) is not None:
+                    li = right
+        line = m.lines[li]
+        line.pop("blocking", None)
+        line["twosided"] = "true"
+        room_side = m.sides[int(line["sidefront"])]
+        room_side["texturetop"] = room_side.pop("texturemiddle", f'"{wall}"')
+        line["sideback"] = str(m.side(sector, texturetop=wall))
+        return
+    for other, (x0, x1, y0, y1, other_kind) in enumerate(boxes):
+        if first + other != sector and x0 <= mid[0] <= x1 and y0 <= mid[1] <= y1:
+            front, back = m.side(sector, texturetop=wall), m.side(first + other, texturetop=wall)
+            line = {"v1": str(m.vertex(*q)), "v2": str(m.vertex(*p)), "twosided": "true",
+                    "sidefront": str(front), "sideback": str(back)}
+            if "door" in (kind, other_kind):
+                # Door_Open (11) on the sectors tagged 1, speed 64, from either side; it stays open
+                line.update({"special": "11", "arg0": "1", "arg1": "64", "playeruse": "true", "playeruseback": "true"})
+                m.sides[back if kind == "door" else front]["texturetop"] = f'"{door}"'
+            m.lines.append(line)
+            return
+    m.lines.append({"v1": str(m.vertex(*q)), "v2": str(m.vertex(*p)), "blocking": "true",
+                    "sidefront": str(m.side(sector, texturemiddle=wall))})
+
+
+def patch_spawn(behavior, start, count):
+    """Make the compiled ENTER script draw the start among map spots start..start+count-1. Its
+    "MINI" chunk holds the map's variables: armour_x, armour_tid, map_point_start_id, map_points."""
+    i = behavior.find(b"MINI")
+    if i < 0 or struct.unpack_from("<ii", behavior, i + 16) != (22, 10):
+        raise ValueError("my_way_home.wad's BEHAVIOR lump is not the one this script knows")
+    return behavior[:i + 20] + struct.pack("<ii", start, count) + behavior[i + 28:]
+
+
+def build_map(path, setup, spawn, extra_spot=None):
+    """Write the WAD of a setup and spawn setting. extra_spot = (x, y, tid) adds a map spot (tests)."""
+    lumps = dict(read_wad(STOCK_WAD))
+    m = UdmfMap(lumps["TEXTMAP"].decode())
+    add_corridor(m, CORRIDORS[setup])
+    start, count = SPAWNS[spawn]
+    if extra_spot is not None:
+        x, y, start = extra_spot
+        count = 1
+        m.blocks["thing"].append({"id": str(start), "x": f"{x:.3f}", "y": f"{y:.3f}", "angle": "0", "type": "9001",
+                                  **{k: "true" for k in ("skill1", "skill2", "skill3", "skill4", "skill5", "single")}})
+    # no ZNODES: they would not match the new geometry (the engine then hangs); it rebuilds them
+    write_wad(path, [("MAP01", b""), ("TEXTMAP", m.text().encode()),
+                     ("BEHAVIOR", patch_spawn(lumps["BEHAVIOR"], start, count)),
+                     ("DIALOGUE", lumps["DIALOGUE"]), ("SCRIPTS", lumps["SCRIPTS"]), ("ENDMAP", b"")])
+    return m
+
+
+def map_path(args):
+    folder = args.map_dir or os.path.join(os.path.expanduser("~"), ".cache", "ppo_hetero_centralized")
+    os.makedirs(folder, exist_ok=True)
+    path = os.path.join(folder, f"my_way_home_setup{args.setup}_{args.spawn}.wad")
+    if not os.path.exists(path):
+        build_map(path, args.setup, args.spawn)
+    return path
+
+
+def special_box(setup):
+    return next(box[:4] for box in CORRIDORS[setup] if box[4] != "open")
+
+
+def in_box(x, y, box, margin=0.0):
+    x0, x1, y0, y1 = box
+    return x0 - margin <= x <= x1 + margin and y0 <= y <= y1
+
+
+def cell_of(x, y):
+    """The (column, row) of a position in the 30 x 26 grid of 32 x 32-unit cells."""
+    return (min(max(int((x - MAP_X0) // CELL), 0), GRID[0] - 1), min(max(int((y - MAP_Y0) // CELL), 0), GRID[1] - 1))
+
+
+# Environment -----------------------------------------------------------------------------------
+# The union action table over buttons [MOVE_FORWARD, TURN_RIGHT, TURN_LEFT, CROUCH or USE].
+# Actions 0-3 are both agents'; action 4 (crouch + forward, or USE) is the skilled agent's.
+ACTIONS = [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 0]]
+SPECIAL = {1: [1, 0, 0, 1], 2: [1, 0, 0, 1], 3: [0, 0, 0, 1]}
+N_UNION = 5
+
+
+class MyWayHome(gym.Env):
+    """One agent in one game. info: x, y (after the step), shortcut (inside the low/door section),
+    special (this step cannot be reproduced by the non-skilled agent: Setups 1, 2 inside the low
+    section; Setup 3 the door started to open)."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, wad, setup, skilled, frame_skip=4, size=42):
+        self.setup, self.skilled, self.frame_skip, self.size = setup, skilled, frame_skip, size
+        self.actions = ACTIONS + ([SPECIAL[setup]] if skilled else [])
+        self.action_space = gym.spaces.Discrete(len(self.actions))
+        self.observation_space = gym.spaces.Box(0.0, 1.0, (size, size), np.float32)
+        self.box = special_box(setup)
+        game = vizdoom.DoomGame()
+        game.set_doom_scenario_path(wad)
+        game.set_doom_map("map01")
+        game.set_screen_resolution(vizdoom.ScreenResolution.RES_160X120)
+        game.set_screen_format(vizdoom.ScreenFormat.GRAY8)
+        game.set_render_hud(False)
+        game.set_window_visible(False)
+        game.set_sound_enabled(False)
+        game.set_available_buttons([vizdoom.Button.MOVE_FORWARD, vizdoom.Button.TURN_RIGHT, vizdoom.Button.TURN_LEFT,
+                                    vizdoom.Button.USE if setup == 3 else vizdoom.Button.CROUCH])
+        game.set_available_game_variables([vizdoom.GameVariable.POSITION_X, vizdoom.GameVariable.POSITION_Y])
+        game.set_sectors_info_enabled(setup == 3 and skilled)
+        game.set_living_reward(0.0)
+        game.set_episode_timeout(0)  # the TimeLimit wrapper truncates
+        game.set_mode(vizdoom.Mode.PLAYER)
+        game.add_game_args("+vid_forcesurface 1")
+        game.init()
+        self.game = game
+        self.rows = np.linspace(0, 119, size).round().astype(np.int64)
+        self.cols = np.linspace(0, 159, size).round().astype(np.int64)
+        self.last = (np.zeros((size, size), np.float32), 0.0, 0.0, 0.0)
+
+    def _read(self):
+        state = self.game.get_state()
+        frame = state.screen_buffer[np.ix_(self.rows, self.cols)].astype(np.float32) / 255.0
+        x, y = state.game_variables[:2]
+        door = state.sectors[len(state.sectors) - 2].ceiling_height if state.sectors else 0.0
+        self.last = (frame, float(x), float(y), float(door))
+        return self.last
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self.game.set_seed(int(seed) % (2 ** 31))
+        self.game.new_episode()
+        frame, x, y, _ = self._read()
+        return frame, {"x": x, "y": y, "shortcut": False, "special": False}
+
+    def step(self, action):
+        _, _, _, door_before = self.last
+        reward = self.game.make_action(self.actions[int(action)], self.frame_skip)
+        terminated = self.game.is_episode_finished()
+        if terminated:  # at the goal; the frame is never used (no bootstrap from a terminal)
+            frame, (x, y), door = self.last[0], GOAL_XY, self.last[3]
+        else:
+            frame, x, y, door = self._read()
+        shortcut = in_box(x, y, self.box, margin=16.0)
+        special = shortcut if self.setup != 3 else (door > door_before and door_before <= 0.0)
+        return frame, float(reward), terminated, False, {"x": x, "y": y, "shortcut": shortcut, "special": bool(special)}
+
+    def close(self):
+        self.game.close()
+
+
+def make_env(wad, setup, skilled, max_steps, frame_skip):
+    def thunk():
+        env = MyWayHome(wad, setup, skilled, frame_skip)
+        env = gym.wrappers.TimeLimit(env, max_episode_steps=max_steps)
+        return gym.wrappers.FrameStackObservation(env, 4)
+    return thunk
+
+
+def make_agent_envs(args, wad, skilled):
+    fns = [make_env(wad, args.setup, skilled, args.max_episode_steps, args.frame_skip)
+           for _ in range(args.num_envs_per_agent)]
+    return gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+
+
+def env_info(infos, key, i):
+    """infos[key] of env i, from final_info when env i's episode ended at this step."""
+    fin = infos.get("final_info")
+    if fin is not None and infos.get("_final_info", np.zeros(i + 1, bool))[i]:
+        return fin[key][i]
+    return infos[key][i]
+
+
+# Input checks ----------------------------------------------------------------------------------
+class ConfigError(Exception):
+    """Bad input, reported in one line before any heavy work starts."""
+
+
+def resolve_args(args):
+    """Fill what the preset and the setup decide, then check; raises ConfigError."""
+    critic, curiosity, cur_input, tree = PRESETS[args.config]
+    if critic == "central":
+        critic = "uvfa" if args.setup == 3 else "centralized"
+    args.critic = args.critic or critic
+    args.curiosity = args.curiosity or curiosity
+    args.curiosity_input = args.curiosity_input or cur_input
+    args.tree_filter = tree if args.tree_filter is None else args.tree_filter
+    args.curiosity_type = args.curiosity_type or ("counts" if args.setup == 3 else "rnd")
+    if args.max_episode_steps is None:
+        args.max_episode_steps = 2600 if args.setup == 3 else 2100
+    if args.num_envs_per_agent is None:
+        args.num_envs_per_agent = 3 if args.setup == 3 else 1
+    for name in ("num_envs_per_agent", "num_steps", "update_epochs", "max_episode_steps", "frame_skip",
+                 "total_episodes", "learning_rate", "progress_interval", "checkpoint_interval", "rnd_features"):
+        if getattr(args, name) <= 0:
+            raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    for name in ("beta", "ent_coef", "clip_coef", "max_grad_norm", "obs_norm_init_steps", "torch_threads"):
+        if getattr(args, name) < 0:
+            raise ConfigError(f"--{name.replace('_', '-')} must not be negative, got {getattr(args, name)}")
+    for name in ("gamma", "gae_lambda"):
+        if not 0.0 <= getattr(args, name) <= 1.0:
+            raise ConfigError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
+    if args.total_timesteps is not None and args.total_timesteps <= 0:
+        raise ConfigError(f"--total-timesteps must be positive, got {args.total_timesteps}")
+    if args.curiosity_off_after_episodes is not None and args.curiosity_off_after_episodes < 0:
+        raise ConfigError(f"--curiosity-off-after-episodes must not be negative, got {args.curiosity_off_after_episodes}")
+    if args.tree_filter and not (args.curiosity == "centralized" and args.curiosity_type == "counts"):
+        raise ConfigError("--tree-filter needs --curiosity centralized --curiosity-type counts "
+                          "(the filter acts on the non-skilled agent's view of shared counts)")
+    if args.curiosity_type == "rnd" and args.curiosity_input == "state-action" and args.curiosity != "none":
+        raise ConfigError("--curiosity-input state-action needs --curiosity-type counts")
+    if not os.path.exists(STOCK_WAD):
+        raise ConfigError(f"the vizdoom package has no {STOCK_WAD}; reinstall it: pip install vizdoom")
+    if args.track:
+        try:
+            import wandb  # noqa: F401
+        except ImportError:
+            raise ConfigError("--track needs wandb: pip install wandb") from None
+    return args
+
+
+# Networks --------------------------------------------------------------------------------------
+def layer_init(layer, std=np.sqrt(2), bias_const=0.0):
+    nn.init.orthogonal_(layer.weight, std)
+    nn.init.constant_(layer.bias, bias_const)
+    return layer
+
+
+def conv_trunk(in_channels=4):
+    """Table 3.1: 4 x [Conv 3x3 s2 p1, 32 ch, ELU] on 42x42 -> 32 x 3 x 3, then Dense 256 ELU."""
+    layers = []
+    for c_in in (in_channels, 32, 32, 32):
+        layers += [layer_init(nn.Conv2d(c_in, 32, 3, stride=2, padding=1)), nn.ELU()]
+    return nn.Sequential(*layers, nn.Flatten(), layer_init(nn.Linear(32 * 3 * 3, 256)), nn.ELU())
+
+
+class Actor(nn.Module):
+    def __init__(self, n_actions):
+        super().__init__()
+        self.net = nn.Sequential(conv_trunk(), layer_init(nn.Linear(256, n_actions), std=0.01))
+
+    def forward(self, obs):
+        return self.net(obs)
+
+
+class Critic(nn.Module):
+    """kind independent: (V_ext, V_int) of shape (B, 1) each; centralized / uvfa: Q_ext and Q_int
+    over the union of actions, (B, 5) each. uvfa adds the agent id and previous action and an
+    LSTM(128), and takes sequences (T, N, ...) with the LSTM state of their first step."""
+
+    def __init__(self, kind):
+        super().__init__()
+        self.kind = kind
+        self.trunk = conv_trunk()
+        width = 1 if kind == "independent" else N_UNION
+        if kind == "uvfa":
+            self.lstm = nn.LSTM(256 + N_UNION + 2, 128)
+            for name, param in self.lstm.named_parameters():
+                if "bias" in name:
+                    nn.init.constant_(param, 0)
+                else:
+                    nn.init.orthogonal_(param, 1.0)
+            self.post = nn.Sequential(layer_init(nn.Linear(128, 256)), nn.ELU())
+        self.ext = layer_init(nn.Linear(256, width), std=1.0)
+        self.int = layer_init(nn.Linear(256, width), std=1.0)
+
+    def initial_state(self, n):
+        return (torch.zeros(1, n, 128), torch.zeros(1, n, 128))
+
+    def forward(self, obs, prev_action=None, agent_id=None, starts=None, state=None, states=None):
+        """obs: (B, 4, 42, 42), or (T, N, 4, 42, 42) for uvfa, with prev_action (T, N) in the
+        union space (-1 at an episode start), agent_id (int) and starts (T, N), 1 where a new
+        episode begins (the LSTM state is cleared there). Returns ext, int and the new state;
+        `states`, a list, collects the state after every step."""
+        if self.kind != "uvfa":
+            h = self.trunk(obs)
+            return self.ext(h), self.int(h), None
+        T, N = obs.shape[:2]
+        h = self.trunk(obs.reshape((T * N,) + obs.shape[2:])).reshape(T, N, -1)
+        prev = nn.functional.one_hot(prev_action.clamp(min=0), N_UNION).float() * (prev_action >= 0).unsqueeze(-1)
+        ident = torch.zeros(T, N, 2)
+        ident[..., agent_id] = 1.0
+        x = torch.cat([h, prev, ident], dim=-1)
+        outs = []
+        for t in range(T):
+            keep = (1.0 - starts[t]).view(1, N, 1)
+            state = (state[0] * keep, state[1] * keep)
+            out, state = self.lstm(x[t:t + 1], state)
+            outs.append(out)
+            if states is not None:
+                states.append(state)
+        h = self.post(torch.cat(outs).reshape(T * N, -1))
+        return self.ext(h).reshape(T, N, -1), self.int(h).reshape(T, N, -1), state
+
+
+def state_values(q, probs):
+    """Eq. 3.3: V_x(s) = sum over a in A_x of pi_x(a|s) Q(s, a); probs (..., |A_x|), q (..., 5)."""
+    return (probs * q[..., :probs.shape[-1]]).sum(-1)
+
+
+# Curiosity -------------------------------------------------------------------------------------
+class RunningMeanStd:
+    """Running mean and variance over batches (the parallel update of Chan et al.)."""
+
+    def __init__(self, shape=(), epsilon=1e-4):
+        self.mean = np.zeros(shape, dtype=np.float64)
+        self.var = np.ones(shape, dtype=np.float64)
+        self.count = epsilon
+
+    def update(self, x):
+        x = np.asarray(x, dtype=np.float64)
+        batch_mean, batch_var, batch_count = x.mean(axis=0), x.var(axis=0), x.shape[0]
+        delta = batch_mean - self.mean
+        total = self.count + batch_count
+        self.mean = self.mean + delta * batch_count / total
+        m2 = self.var * self.count + batch_var * batch_count + delta ** 2 * self.count * batch_count / total
+        self.var = m2 / total
+        self.count = total
+
+    def state_dict(self):
+        return {"mean": self.mean, "var": self.var, "count": self.count}
+
+    def load_state_dict(self, state):
+        self.mean, self.var, self.count = state["mean"], state["var"], state["count"]
+
+
+class IntrinsicReturnNorm:
+    """Eq. 3.6: r_int / sigma(G_int), G_t = gamma * G_{t-1} + r_t run forward in time per env;
+    sigma is the running std of every G_t seen so far."""
+
+    def __init__(self, num_envs, gamma):
+        self.gamma = gamma
+        self.G = np.zeros(num_envs, dtype=np.float64)
+        self.rms = RunningMeanStd()
+
+    def __call__(self, r_int):
+        G = np.empty(r_int.shape, dtype=np.float64)
+        for t in range(r_int.shape[0]):
+            self.G = self.gamma * self.G + r_int[t]
+            G[t] = self.G
+        self.rms.update(G.reshape(-1))
+        return r_int / np.sqrt(self.rms.var + 1e-8)
+
+
+def count_key(cell_before, action, cell_after, state_action):
+    """The counts key: the cell after the step, or (the cell before it, the union action)."""
+    return cell_before + (action,) if state_action else cell_after + (0,)
+
+
+class CountCuriosity:
+    """1/sqrt(N(key)) over map cells (x N_UNION actions). views[k] is agent k's table.
+    independent: each agent counts only its own steps; centralized: every step counts in both
+    views, except that with the tree filter the skilled agent's steps are held back from the
+    non-skilled view until its episode ends and dropped up to its last non-reproducible step."""
+
+    def __init__(self, mode, tree_filter, num_envs):
+        self.mode, self.tree_filter = mode, tree_filter
+        self.views = [np.zeros(GRID + (N_UNION,), np.int64) for _ in AGENTS]
+        self.pending = [[] for _ in range(num_envs)]  # skilled env i's held-back keys
+
+    def step(self, agent, env, key, special=False, done=False):
+        """Count one step of `agent` in its env `env` and return its bonus 1/sqrt(N)."""
+        self.views[agent][key] += 1
+        bonus = 1.0 / math.sqrt(self.views[agent][key])
+        if self.mode == "centralized":
+            other = 1 - agent
+            if self.tree_filter and agent == 0:
+                self.pending[env].append(key)
+                if special:  # from the episode start up to here: not reproducible
+                    self.pending[env].clear()
+                if done:
+                    for k in self.pending[env]:
+                        self.views[other][k] += 1
+                    self.pending[env].clear()
+            else:
+                self.views[other][key] += 1
+        return bonus
+
+
+class RNDModel(nn.Module):
+    """Random network distillation on the newest frame: a fixed random target and a trained
+    predictor, both 3 x [Conv 3x3 s2, ELU] -> Linear(features)."""
+
+    def __init__(self, features):
+        super().__init__()
+
+        def net():
+            return nn.Sequential(nn.Conv2d(1, 32, 3, stride=2, padding=1), nn.ELU(),
+                                 nn.Conv2d(32, 32, 3, stride=2, padding=1), nn.ELU(),
+                                 nn.Conv2d(32, 32, 3, stride=2, padding=1), nn.ELU(),
+                                 nn.Flatten(), nn.Linear(32 * 6 * 6, features))
+
+        self.target, self.predictor = net(), net()
+        for p in self.target.parameters():
+            p.requires_grad_(False)
+
+    def forward(self, frames):
+        return ((self.predictor(frames) - self.target(frames)) ** 2).mean(-1)
+
+
+class RNDCuriosity:
+    """independent: one RND and one input normaliser per agent; centralized: one of each, fed and
+    trained with both agents' data (Eq. 3.7 input standardisation, clipped to [-5, 5])."""
+
+    def __init__(self, mode, features, lr):
+        n = 2 if mode == "independent" else 1
+        self.models = [RNDModel(features) for _ in range(n)]
+        self.optimizers = [torch.optim.Adam(m.predictor.parameters(), lr=lr) for m in self.models]
+        self.norms = [RunningMeanStd((1, 42, 42)) for _ in range(n)]
+        self.index = (lambda agent: agent) if n == 2 else (lambda agent: 0)
+
+    def _input(self, agent, frames):
+        norm = self.norms[self.index(agent)]
+        x = (frames - norm.mean) / np.sqrt(norm.var + 1e-8)
+        return torch.as_tensor(np.clip(x, -5.0, 5.0), dtype=torch.float32)
+
+    def observe(self, agent, frames):
+        self.norms[self.index(agent)].update(frames)
+
+    def bonus(self, agent, frames):
+        with torch.no_grad():
+            return self.models[self.index(agent)](self._input(agent, frames)).numpy()
+
+    def update(self, agent, frames, max_grad_norm):
+        k = self.index(agent)
+        loss = self.models[k](self._input(agent, frames)).mean()
+        self.optimizers[k].zero_grad()
+        loss.backward()
+        nn.utils.clip_grad_norm_(self.models[k].predictor.parameters(), max_grad_norm)
+        self.optimizers[k].step()
+        return loss.item()
+
+
+# Metrics -----------------------------------------------------------------------------------------
+class AgentTracker:
+    """Per agent: success rate and steps to the goal over the last 100 episodes, the skilled
+    agent's success through the shortcut (_OPT), and the episodes to 90% success and to 80%
+    success through the shortcut (Table 3.3)."""
+
+    def __init__(self):
+        self.success, self.opt, self.steps = deque(maxlen=100), deque(maxlen=100), deque(maxlen=100)
+        self.episodes = 0
+        self.episodes_to_90 = self.episodes_to_80_opt = None
+
+    def add(self, success, through_shortcut, length):
+        self.episodes += 1
+        self.success.append(float(success))
+        self.opt.append(float(success and through_shortcut))
+        if success:
+            self.steps.append(length)
+        if self.episodes_to_90 is None and len(self.success) == 100 and self.success_rate() >= 0.9:
+            self.episodes_to_90 = self.episodes
+        if self.episodes_to_80_opt is None and len(self.opt) == 100 and self.opt_rate() >= 0.8:
+            self.episodes_to_80_opt = self.episodes
+
+    def success_rate(self):
+        return float(np.mean(self.success)) if self.success else float("nan")
+
+    def opt_rate(self):
+        return float(np.mean(self.opt)) if self.opt else float("nan")
+
+    def steps_to_goal(self):
+        return float(np.mean(self.steps)) if self.steps else float("nan")
+
+
+class StopFlag:
+    """Ctrl-C / SIGTERM set a flag; the loop stops at the end of the update in progress."""
+
+    def __init__(self):
+        self.stop = False
+        self._old = {s: signal.signal(s, self._handler) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def _handler(self, signum, frame):
+        if self.stop:
+            raise KeyboardInterrupt
+        self.stop = True
+        print(f"signal {signum}: stopping after this update", flush=True)
+
+    def restore(self):
+        for s, h in self._old.items():
+            signal.signal(s, h)
+
+
+def gae(rewards, values, next_values, terminals, ends, gamma, lam):
+    """GAE over (T, N) arrays. values[t] = V(s_t); next_values[t] = V(s_{t+1}) of the same
+    episode (V(real last obs) where it was truncated; ignored where terminal); ends[t] = 1 where
+    the episode ended at t (terminated or truncated), so that the sum stops there."""
+    T = rewards.shape[0]
+    adv = np.zeros_like(rewards)
+    last = np.zeros(rewards.shape[1], dtype=rewards.dtype)
+    for t in reversed(range(T)):
+        delta = rewards[t] + gamma * next_values[t] * (1.0 - terminals[t]) - values[t]
+        last = delta + gamma * lam * (1.0 - ends[t]) * last
+        adv[t] = last
+    return adv
+
+
+def save_maps(run_dir, maps, save_images):
+    np.savez(os.path.join(run_dir, "maps.npz"), **maps)
+    if not save_images:
+        return
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return
+    for name, grid in maps.items():
+        fig, ax = plt.subplots(figsize=(6, 5))
+        im = ax.imshow(np.asarray(grid, dtype=np.float64).T, origin="lower", cmap="coolwarm" if "diff" in name else "viridis")
+        fig.colorbar(im, ax=ax)
+        ax.set_title(name)
+        ax.set_xlabel("x cell (32 units)")
+        ax.set_ylabel("y cell (32 units)")
+        fig.savefig(os.path.join(run_dir, f"{name}.png"), dpi=80)
+        plt.close(fig)
+
+
+# Training ----------------------------------------------------------------------------------------
+def train(args):
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    if args.torch_threads > 0:
+        torch.set_num_threads(args.torch_threads)
+    run_name = args.run_name or f"setup{args.setup}_{args.spawn}__{args.config}__{args.seed}__{int(time.time())}"
+    run_dir = os.path.join("runs", run_name)
+    os.makedirs(run_dir, exist_ok=True)
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+        json.dump(vars(args), f, indent=2)
+    wad = map_path(args)
+    N, T = args.num_envs_per_agent, args.num_steps
+    envs = [make_agent_envs(args, wad, skilled=(k == 0)) for k in range(2)]
+    n_actions = [N_UNION, N_UNION - 1]
+
+    actors = [Actor(n) for n in n_actions]
+    actor_opts = [torch.optim.Adam(a.parameters(), lr=args.learning_rate, eps=1e-5) for a in actors]
+    if args.critic == "independent":
+        critics = [Critic("independent"), Critic("independent")]
+    else:
+        critics = [Critic(args.critic)] * 2
+    critic_opts = [torch.optim.Adam(c.parameters(), lr=args.learning_rate, eps=1e-5) for c in critics]
+    if critics[0] is critics[1]:
+        critic_opts[1] = critic_opts[0]
+    counts = CountCuriosity(args.curiosity, args.tree_filter, N) if args.curiosity != "none" and args.curiosity_type == "counts" else None
+    rnd = RNDCuriosity(args.curiosity, args.rnd_features, args.learning_rate) if args.curiosity != "none" and args.curiosity_type == "rnd" else None
+    int_norm = [IntrinsicReturnNorm(N, args.gamma) for _ in AGENTS]
+    trackers = [AgentTracker() for _ in AGENTS]
+    visits = [np.zeros(GRID, np.int64) for _ in AGENTS]
+    vdiff_sum, vdiff_n = np.zeros(GRID), np.zeros(GRID)
+    adv_ext_sum = [np.zeros(GRID) for _ in AGENTS]
+    adv_int_sum = [np.zeros(GRID) for _ in AGENTS]
+    adv_n = [np.zeros(GRID) for _ in AGENTS]
+
+    run_logger = RunLogger(args, run_dir)
+    stop_flag = StopFlag()
+
+    obs, pos, prev_act = [], [], []
+    for k in range(2):
+        o, info = envs[k].reset(seed=[args.seed + 10000 * (k * N + i) for i in range(N)])
+        obs.append(o)
+        pos.append(np.stack([info["x"], info["y"]], axis=1))
+        prev_act.append(np.full(N, -1, np.int64))
+    if rnd is not None and args.obs_norm_init_steps > 0:  # Eq. 3.7 statistics from random play
+        for k in range(2):
+            for _ in range(args.obs_norm_init_steps):
+                o, _, term, trunc, info = envs[k].step(envs[k].action_space.sample())
+                rnd.observe(k, o[:, -1:])
+            obs[k], info = envs[k].reset(seed=[args.seed + 10000 * (k * N + i) + 1 for i in range(N)])
+            pos[k] = np.stack([info["x"], info["y"]], axis=1)
+    lstm_state = [critics[0].initial_state(N) if args.critic == "uvfa" else None for _ in AGENTS]
+    ep_len = [np.zeros(N, np.int64) for _ in AGENTS]
+    ep_shortcut = [np.zeros(N, bool) for _ in AGENTS]
+    global_step = update = 0
+    start_time = time.time()
+
+    def checkpoint_state():
+        return {"args": vars(args), "update": update, "global_step": global_step,
+                "actors": [a.state_dict() for a in actors], "actor_optimizers": [o.state_dict() for o in actor_opts],
+                "critics": [c.state_dict() for c in critics], "critic_optimizers": [o.state_dict() for o in critic_opts],
+                "counts": counts.views if counts is not None else None,
+                "episodes": [t.episodes for t in trackers]}
+
+    def done_training():
+        eps = min(t.episodes for t in trackers)
+        steps_done = args.total_timesteps is not None and global_step >= args.total_timesteps
+        return eps >= args.total_episodes or steps_done
+
+    while not done_training() and not stop_flag.stop:
+        update += 1
+        buf = []
+        for k in range(2):
+            buf.append({
+                "obs": np.zeros((T, N, 4, 42, 42), np.float32), "act": np.zeros((T, N), np.int64),
+                "prev": np.zeros((T, N), np.int64), "start": np.zeros((T, N), np.float32),
+                "logp": np.zeros((T, N), np.float32), "probs": np.zeros((T, N, n_actions[k]), np.float32),
+                "r_ext": np.zeros((T, N), np.float32), "r_int": np.zeros((T, N), np.float32),
+                "term": np.zeros((T, N), np.float32), "end": np.zeros((T, N), np.float32),
+                "final_obs": {}, "cells": np.zeros((T, N, 2), np.int64), "frames": np.zeros((T, N, 1, 42, 42), np.float32),
+            })
+            buf[k]["lstm0"] = lstm_state[k]
+
+        # Rollout: both agents step their own games -------------------------------------------
+        for t in range(T):
+            for k in range(2):
+                b = buf[k]
+                b["obs"][t], b["prev"][t], b["start"][t] = obs[k], prev_act[k], (prev_act[k] < 0)
+                with torch.no_grad():
+                    logits = actors[k](torch.as_tensor(obs[k]))
+                    dist = torch.distributions.Categorical(logits=logits)
+                    action = dist.sample()
+                b["act"][t], b["logp"][t], b["probs"][t] = action.numpy(), dist.log_prob(action).numpy(), dist.probs.numpy()
+                next_obs, reward, term, trunc, infos = envs[k].step(action.numpy())
+                done = term | trunc
+                for i in range(N):
+                    x, y = float(env_info(infos, "x", i)), float(env_info(infos, "y", i))
+                    special = bool(env_info(infos, "special", i))
+                    ep_shortcut[k][i] |= bool(env_info(infos, "shortcut", i))
+                    before, after = cell_of(*pos[k][i]), cell_of(x, y)
+                    visits[k][after] += 1
+                    b["cells"][t, i] = after
+                    if counts is not None:
+                        key = count_key(before, int(action[i]), after, args.curiosity_input == "state-action")
+                        b["r_int"][t, i] = counts.step(k, i, key, special=special and k == 0, done=bool(done[i]))
+                    ep_len[k][i] += 1
+                    if done[i]:
+                        trackers[k].add(bool(term[i]), bool(ep_shortcut[k][i]), int(ep_len[k][i]))
+                        ep_len[k][i], ep_shortcut[k][i] = 0, False
+                        if trunc[i]:
+                            b["final_obs"][(t, i)] = infos["final_obs"][i]
+                        pos[k][i] = (infos["x"][i], infos["y"][i])  # the new episode's start
+                    else:
+                        pos[k][i] = (x, y)
+                real_next = np.array([infos["final_obs"][i] if done[i] else next_obs[i] for i in range(N)], np.float32)
+                b["frames"][t] = real_next[:, -1:]
+                b["r_ext"][t], b["term"][t], b["end"][t] = reward, term, done
+                prev_act[k] = np.where(done, -1, action.numpy())
+                obs[k] = next_obs
+            global_step += N
+
+        # Intrinsic rewards (Eq. 3.6), values (Eq. 3.3) and advantages (Eq. 3.2) ----------------
+        logs = {}
+        for k in range(2):
+            b = buf[k]
+            if rnd is not None:
+                rnd.observe(k, b["frames"].reshape(T * N, 1, 42, 42))
+                b["r_int"] = rnd.bonus(k, b["frames"].reshape(T * N, 1, 42, 42)).reshape(T, N)
+            raw = b["r_int"].copy()
+            b["r_int"] = int_norm[k](b["r_int"]).astype(np.float32) if args.curiosity != "none" else b["r_int"] * 0
+            beta = args.beta
+            if args.curiosity == "none" or (args.curiosity_off_after_episodes is not None
+                                            and trackers[k].episodes >= args.curiosity_off_after_episodes):
+                beta = 0.0
+            b["beta"] = beta
+            with torch.no_grad():
+                v_ext, v_int, next_ext, next_int, new_state = rollout_values(critics[k], actors[k], b, obs[k], prev_act[k], k)
+            lstm_state[k] = new_state
+            a_ext = gae(b["r_ext"], v_ext, next_ext, b["term"], b["end"], args.gamma, args.gae_lambda)
+            a_int = gae(b["r_int"], v_int, next_int, b["term"], b["end"], args.gamma, args.gae_lambda)
+            b["adv"] = a_ext + beta * a_int
+            b["ret_ext"], b["ret_int"] = a_ext + v_ext, a_int + v_int
+            for t in range(T):
+                for i in range(N):
+                    c = tuple(b["cells"][t, i])
+                    adv_ext_sum[k][c] += abs(a_ext[t, i])
+                    adv_int_sum[k][c] += beta * abs(a_int[t, i])
+                    adv_n[k][c] += 1
+            logs[f"{AGENTS[k]}/intrinsic_reward_raw"] = float(raw.mean())
+            logs[f"{AGENTS[k]}/intrinsic_reward"] = float(b["r_int"].mean())
+            logs[f"{AGENTS[k]}/beta"] = beta
+        # where the agents' value estimates differ (Fig. 3.1b), on the states both critics see
+        with torch.no_grad():
+            for k in range(2):
+                o = torch.as_tensor(buf[k]["obs"]).reshape((T * N, 4, 42, 42))
+                v = [critic_values(critics[j], buf[k], torch.softmax(actors[j](o), -1).reshape(T, N, -1), j,
+                                   buf[k]["lstm0"])[0].numpy() for j in range(2)]
+                diff = v[0] - v[1]
+                for t in range(T):
+                    for i in range(N):
+                        c = tuple(buf[k]["cells"][t, i])
+                        vdiff_sum[c] += diff[t, i]
+                        vdiff_n[c] += 1
+
+        # PPO: each actor on its own data; the critic one step per agent's batch -----------------
+        for k in range(2):
+            logs.update(ppo_update(actors[k], actor_opts[k], critics[k], critic_opts[k], buf[k], args, k))
+            if rnd is not None and args.curiosity != "none":
+                logs[f"{AGENTS[k]}/rnd_loss"] = rnd.update(k, buf[k]["frames"].reshape(T * N, 1, 42, 42), args.max_grad_norm)
+
+        sps = global_step * 2 / max(time.time() - start_time, 1e-9)
+        for k in range(2):
+            tr = trackers[k]
+            logs.update({f"{AGENTS[k]}/success_rate": tr.success_rate(), f"{AGENTS[k]}/steps_to_goal": tr.steps_to_goal(),
+                         f"{AGENTS[k]}/episodes": tr.episodes})
+        logs["skilled/success_rate_opt"] = trackers[0].opt_rate()
+        logs["charts/episodic_return"] = float(np.nanmean([trackers[0].success_rate(), trackers[1].success_rate()]))
+        logs["charts/SPS"] = sps
+        run_logger.log(global_step, update, logs)
+        run_logger.progress(global_step, sps, trackers)
+        if args.save_model and update % args.checkpoint_interval == 0:
+            save_checkpoint(run_dir, checkpoint_state())
+
+    stopped = stop_flag.stop
+    stop_flag.restore()
+    for e in envs:
+        e.close()
+    if args.save_model or stopped:
+        save_checkpoint(run_dir, checkpoint_state())
+    with np.errstate(invalid="ignore", divide="ignore"):
+        maps = {"visits_skilled": visits[0], "visits_non_skilled": visits[1],
+                "value_diff": np.where(vdiff_n > 0, vdiff_sum / np.maximum(vdiff_n, 1), np.nan)}
+        for k in range(2):
+            n = np.maximum(adv_n[k], 1)
+            # +1 where the extrinsic advantage dominates, -1 where beta * the intrinsic one does
+            maps[f"advantage_dominance_{AGENTS[k]}"] = np.where(adv_n[k] > 0, np.sign(adv_ext_sum[k] / n - adv_int_sum[k] / n), np.nan)
+    save_maps(run_dir, maps, args.save_images)
+    summary = {
+        "run_dir": run_dir, "setup": args.setup, "spawn": args.spawn, "config": args.config, "seed": args.seed,
+        "critic": args.critic, "curiosity": args.curiosity, "curiosity_type": args.curiosity_type,
+        "curiosity_input": args.curiosity_input, "tree_filter": args.tree_filter,
+        "global_step": global_step, "agent_steps_total": 2 * global_step, "updates": update, "interrupted": stopped,
+        "wall_time_s": time.time() - start_time, "SPS": 2 * global_step / max(time.time() - start_time, 1e-9),
+    }
+    for k in range(2):
+        tr = trackers[k]
+        summary[AGENTS[k]] = {"episodes": tr.episodes, "success_rate": tr.success_rate(), "steps_to_goal": tr.steps_to_goal(),
+                              "episodes_to_90_success": tr.episodes_to_90}
+    summary["skilled"].update({"success_rate_opt": trackers[0].opt_rate(), "episodes_to_80_success_opt": trackers[0].episodes_to_80_opt})
+    with open(os.path.join(run_dir, "summary.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+    run_logger.close(summary)
+    return summary
+
+
+def critic_values(critic, b, probs, agent_id, state0):
+    """V_ext, V_int (T, N) of a rollout's states for agent `agent_id`: the critic's V, or Eq. 3.3
+    from its Q and the agent's probs (T, N, |A_x|); for uvfa also the LSTM state after each step."""
+    obs = torch.as_tensor(b["obs"])
+    T, N = obs.shape[:2]
+    if critic.kind == "uvfa":
+        states = []
+        q_ext, q_int, state = critic(obs, torch.as_tensor(b["prev"]), agent_id, torch.as_tensor(b["start"]), state0,
+                                     states=states)
+        return state_values(q_ext, probs), state_values(q_int, probs), states
+    e, i, _ = critic(obs.reshape((T * N,) + obs.shape[2:]))
+    if critic.kind == "independent":
+        return e[:, 0].reshape(T, N), i[:, 0].reshape(T, N), None
+    p = probs.reshape(T * N, -1)
+    return state_values(e, p).reshape(T, N), state_values(i, p).reshape(T, N), None
+
+
+def single_values(critic, actor, obs, prev, agent_id, state):
+    """V_ext, V_int of single states obs (n, 4, 42, 42) that follow the given LSTM state."""
+    probs = torch.softmax(actor(obs), -1)
+    if critic.kind == "uvfa":
+        e, i, _ = critic(obs[None], prev[None], agent_id, (prev[None] < 0).float(), state)
+        return state_values(e[0], probs), state_values(i[0], probs)
+    e, i, _ = critic(obs)
+    if critic.kind == "independent":
+        return e[:, 0], i[:, 0]
+    return state_values(e, probs), state_values(i, probs)
+
+
+def rollout_values(critic, actor, b, last_obs, last_prev, agent_id):
+    """Values of the rollout's states, the values of the states after them (V(real last obs) at
+    truncations, V(s_T) after the last step) and the LSTM state that the next rollout starts from."""
+    T, N = b["act"].shape
+    obs = torch.as_tensor(b["obs"])
+    probs = torch.softmax(actor(obs.reshape((T * N,) + obs.shape[2:])), -1).reshape(T, N, -1)
+    v_ext, v_int, states = critic_values(critic, b, probs, agent_id, b["lstm0"])
+    next_ext, next_int = torch.zeros(T, N), torch.zeros(T, N)
+    next_ext[:-1], next_int[:-1] = v_ext[1:], v_int[1:]
+    end_state = states[-1] if states else None
+    e, i = single_values(critic, actor, torch.as_tensor(last_obs), torch.as_tensor(last_prev), agent_id, end_state)
+    next_ext[-1], next_int[-1] = e, i
+    for (t, n), final in b["final_obs"].items():  # truncated: bootstrap from the real last obs
+        state = None
+        if states:
+            state = (states[t][0][:, n:n + 1], states[t][1][:, n:n + 1])
+        e, i = single_values(critic, actor, torch.as_tensor(final)[None], torch.as_tensor(b["act"][t, n:n + 1]),
+                             agent_id, state)
+        next_ext[t, n], next_int[t, n] = e[0], i[0]
+    return v_ext.numpy(), v_int.numpy(), next_ext.numpy(), next_int.numpy(), end_state
+
+
+def ppo_update(actor, actor_opt, critic, critic_opt, b, args, agent_id):
+    """PPO on one agent's rollout (one minibatch, as the thesis): the clipped surrogate with an
+    entropy bonus for its actor, and the critic's MSE on both heads, on V (independent) or on
+    Q(s_t, a_t) (Eq. 3.4). uvfa replays the sequences from the rollout's first LSTM state."""
+    T, N = b["act"].shape
+    obs = torch.as_tensor(b["obs"]).reshape(T * N, 4, 42, 42)
+    act = torch.as_tensor(b["act"]).reshape(-1)
+    old_logp = torch.as_tensor(b["logp"]).reshape(-1)
+    adv = torch.as_tensor(b["adv"]).reshape(-1)
+    adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    ret_ext, ret_int = torch.as_tensor(b["ret_ext"]).reshape(-1), torch.as_tensor(b["ret_int"]).reshape(-1)
+    name = AGENTS[agent_id]
+    for _ in range(args.update_epochs):
+        dist = torch.distributions.Categorical(logits=actor(obs))
+        logp = dist.log_prob(act)
+        ratio = (logp - old_logp).exp()
+        pg_loss = torch.max(-adv * ratio, -adv * ratio.clamp(1 - args.clip_coef, 1 + args.clip_coef)).mean()
+        entropy = dist.entropy().mean()
+        actor_loss = pg_loss - args.ent_coef * entropy
+        actor_opt.zero_grad()
+        actor_loss.backward()
+        nn.utils.clip_grad_norm_(actor.parameters(), args.max_grad_norm)
+        actor_opt.step()
+
+        if critic.kind == "uvfa":
+            e, i, _ = critic(torch.as_tensor(b["obs"]), torch.as_tensor(b["prev"]), agent_id,
+                             torch.as_tensor(b["start"]), b["lstm0"])
+            e, i = e.reshape(T * N, -1), i.reshape(T * N, -1)
+        else:
+            e, i, _ = critic(obs)
+        if critic.kind == "independent":
+            pred_ext, pred_int = e[:, 0], i[:, 0]
+        else:
+            pred_ext, pred_int = e.gather(1, act[:, None])[:, 0], i.gather(1, act[:, None])[:, 0]
+        value_loss = 0.5 * (((pred_ext - ret_ext) ** 2).mean() + ((pred_int - ret_int) ** 2).mean())
+        critic_opt.zero_grad()
+        value_loss.backward()
+        nn.utils.clip_grad_norm_(critic.parameters(), args.max_grad_norm)
+        critic_opt.step()
+    with torch.no_grad():
+        approx_kl = ((ratio - 1) - (logp - old_logp)).mean().item()
+    return {f"{name}/policy_loss": pg_loss.item(), f"{name}/value_loss": value_loss.item(),
+            f"{name}/entropy": entropy.item(), f"{name}/approx_kl": approx_kl}
+
+
+class RunLogger:
+    """metrics.jsonl (one line per update), optional wandb, and the progress line."""
+
+    def __init__(self, args, run_dir):
+        self.args = args
+        self.metrics = open(os.path.join(run_dir, "metrics.jsonl"), "w")
+        self.wandb = None
+        if args.track:
+            import wandb
+
+            self.wandb = wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, config=vars(args),
+                                    name=os.path.basename(run_dir), dir=run_dir)
+        self.last_progress = 0.0
+
+    def log(self, global_step, update, metrics):
+        self.metrics.write(json.dumps({"global_step": global_step, "update": update, **metrics}) + "\n")
+        self.metrics.flush()
+        if self.wandb is not None:
+            self.wandb.log(metrics, step=global_step)
+
+    def progress(self, global_step, sps, trackers, force=False):
+        now = time.time()
+        if not force and now - self.last_progress < self.args.progress_interval:
+            return
+        self.last_progress = now
+        eps = " | ".join(f"{AGENTS[k]} {tr.episodes} ep, success {tr.success_rate():.2f}" for k, tr in enumerate(trackers))
+        print(f"[{min(t.episodes for t in trackers)}/{self.args.total_episodes} episodes] step {global_step:,} "
+              f"| {sps:,.0f} agent steps/s | {eps}", flush=True)
+
+    def close(self, summary=None):
+        self.metrics.close()
+        if self.wandb is not None:
+            for k, v in (summary or {}).items():
+                if isinstance(v, (int, float)) or v is None:
+                    self.wandb.summary[k] = v
+            self.wandb.finish()
+
+
+def save_checkpoint(run_dir, state):
+    """Atomic: a crash while writing never leaves a half-written checkpoint behind."""
+    path = os.path.join(run_dir, "checkpoint.pt")
+    torch.save(state, path + ".tmp")
+    os.replace(path + ".tmp", path)
+
+
+def main(argv=None):
+    args = tyro.cli(Args, args=argv)
+    try:
+        resolve_args(args)
+        return train(args)
+    except ConfigError as e:
+        print(f"{os.path.basename(sys.argv[0])}: error: {e}", file=sys.stderr)
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()
