@@ -33,8 +33,8 @@ Curiosity (``--curiosity none|independent|centralized``, ``--curiosity-type coun
 
 Presets (``--config``, Table 3.2): PPO, IC_IC, IC_CC, CC_IC, CC_CC_sh, CC_CC_sh_action,
 CC_CC_sh_action_filter (default). As in the thesis's two case studies, a centralized critic is
-``uvfa`` with counts in Setup 3 and ``centralized`` with RND in Setups 1 and 2. Explicit flags
-override a preset.
+``uvfa`` in Setup 3 and ``centralized`` in Setups 1 and 2; the thesis's case study 1 (Setups 1,
+2) used RND, ``--curiosity-type rnd``. Explicit flags override a preset.
 
 Environment: the stock my_way_home.wad with a corridor carved in (built on first use into
 ``--map-dir``), 42x42 grayscale frames in [0, 1], 4 stacked, action repeat 4, reward 1 at the
@@ -126,9 +126,9 @@ class Args:
     curiosity_input: Optional[Literal["state", "state-action"]] = None
     """counts key: the cell after the step, or (cell before the step, action)"""
     tree_filter: Optional[bool] = None
-    """if toggled, non-reproducible skilled experiences do not update the non-skilled agent's counts"""
+    """True: non-reproducible skilled experiences do not update the non-skilled agent's counts"""
     curiosity_type: Optional[Literal["counts", "rnd"]] = None
-    """visitation counts over map cells, or RND; default counts in Setup 3, rnd in Setups 1, 2"""
+    """visitation counts over map cells, or RND (the thesis's Setups 1, 2)"""
     curiosity_off_after_episodes: Optional[int] = None
     """beta = 0 for an agent after this many of its episodes (the thesis's _1000, _3000)"""
     beta: float = 1.0 / 3.0
@@ -487,7 +487,7 @@ def resolve_args(args):
     args.curiosity = args.curiosity or curiosity
     args.curiosity_input = args.curiosity_input or cur_input
     args.tree_filter = tree if args.tree_filter is None else args.tree_filter
-    args.curiosity_type = args.curiosity_type or ("counts" if args.setup == 3 else "rnd")
+    args.curiosity_type = args.curiosity_type or "counts"
     if args.max_episode_steps is None:
         args.max_episode_steps = 2600 if args.setup == 3 else 2100
     if args.num_envs_per_agent is None:
@@ -995,7 +995,8 @@ def train(args):
             logs.update({f"{AGENTS[k]}/success_rate": tr.success_rate(), f"{AGENTS[k]}/steps_to_goal": tr.steps_to_goal(),
                          f"{AGENTS[k]}/episodes": tr.episodes})
         logs["skilled/success_rate_opt"] = trackers[0].opt_rate()
-        logs["charts/episodic_return"] = float(np.nanmean([trackers[0].success_rate(), trackers[1].success_rate()]))
+        rates = [tr.success_rate() for tr in trackers if tr.success]
+        logs["charts/episodic_return"] = float(np.mean(rates)) if rates else float("nan")  # mean success
         logs["charts/SPS"] = sps
         run_logger.log(global_step, update, logs)
         run_logger.progress(global_step, sps, trackers)

@@ -1,0 +1,238 @@
+"""ppo_hetero_centralized.py: the modified maps in the real game, the critic and curiosity
+formulas on hand-made values, presets, bad input and smoke runs of every mode."""
+import json
+
+import numpy as np
+import pytest
+import torch
+import vizdoom
+
+from conftest import assert_one_line_error, run_main
+import ppo_hetero_centralized as ph
+
+FORWARD, USE_OR_CROUCH = 0, 4
+
+
+def face(env, angle):
+    """Turn in place until the agent looks at `angle` degrees (0 = east)."""
+    for _ in range(300):
+        d = (angle - env.game.get_game_variable(vizdoom.GameVariable.ANGLE) + 540) % 360 - 180
+        if abs(d) < 4:
+            return
+        env.game.make_action([0, 0, 1, 0] if d > 0 else [0, 1, 0, 0], 1)
+    raise AssertionError("could not turn")
+
+
+def walk(env, action, steps):
+    info = {}
+    specials = []
+    for _ in range(steps):
+        _, reward, terminated, _, info = env.step(action)
+        specials.append(info["special"])
+        if terminated:
+            break
+    return info, specials
+
+
+@pytest.fixture
+def game_at(tmp_path):
+    envs = []
+
+    def make(setup, skilled, x, y, angle):
+        wad = str(tmp_path / f"s{setup}_{x}_{y}.wad")
+        ph.build_map(wad, setup, "dense", extra_spot=(x, y, 27))
+        env = ph.MyWayHome(wad, setup, skilled)
+        envs.append(env)
+        env.reset(seed=1)
+        face(env, angle)
+        return env
+
+    yield make
+    for env in envs:
+        env.close()
+
+
+@pytest.mark.parametrize("setup", [1, 2, 3])
+def test_every_sidedef_is_used_once(setup, tmp_path):
+    m = ph.build_map(str(tmp_path / "m.wad"), setup, "dense")
+    used = sorted(int(line[k]) for line in m.lines for k in ("sidefront", "sideback") if k in line)
+    assert used == list(range(len(m.sides)))
+    assert len(m.sectors) == 18 + 3  # the stock map and the corridor's three boxes
+
+
+@pytest.mark.parametrize("setup, start, angle, passed", [
+    (1, (700, -176), 0, lambda x, y: x > 960),      # into the right room
+    (2, (500, -448), 0, lambda x, y: x > 1000),     # under the goal alcove
+    (3, (700, -176), 0, lambda x, y: x > 960),
+])
+def test_the_corridor_blocks_the_non_skilled_and_lets_the_skilled_pass(game_at, setup, start, angle, passed):
+    x0 = ph.special_box(setup)[0]
+    env = game_at(setup, False, *start, angle)
+    info, specials = walk(env, FORWARD, 40)
+    assert info["x"] < x0 and not passed(info["x"], info["y"]) and not any(specials)
+    env = game_at(setup, True, *start, angle)
+    if setup == 3:
+        walk(env, FORWARD, 12)  # up to the door
+        _, specials = walk(env, USE_OR_CROUCH, 1)
+        assert specials == [True]  # the door started to open: not reproducible
+        info, _ = walk(env, FORWARD, 40)
+    else:
+        info, specials = walk(env, USE_OR_CROUCH, 60)
+        assert any(specials)  # inside the low section
+    assert passed(info["x"], info["y"]), info
+
+
+def test_the_door_stays_shut_when_only_pushed(game_at):
+    env = game_at(3, True, 700, -176, 0)
+    info, _ = walk(env, FORWARD, 40)
+    assert info["x"] < ph.special_box(3)[0]
+
+
+@pytest.mark.parametrize("spawn, where", [("sparse", (240, -176)), ("very-sparse", (544, -672))])
+def test_fixed_spawns(spawn, where, tmp_path):
+    wad = str(tmp_path / f"{spawn}.wad")
+    ph.build_map(wad, 1, spawn)
+    env = ph.MyWayHome(wad, 1, False)
+    try:
+        for seed in (1, 2):
+            _, info = env.reset(seed=seed)
+            assert abs(info["x"] - where[0]) < 1 and abs(info["y"] - where[1]) < 1
+    finally:
+        env.close()
+
+
+def test_dense_spawn_varies(tmp_path):
+    wad = str(tmp_path / "dense.wad")
+    ph.build_map(wad, 3, "dense")
+    env = ph.MyWayHome(wad, 3, False)
+    try:
+        starts = {tuple(np.round([info["x"], info["y"]])) for info in (env.reset(seed=s)[1] for s in range(8))}
+    finally:
+        env.close()
+    assert len(starts) >= 4
+
+
+def test_state_values_sum_pi_q_over_each_agents_actions():
+    q = torch.tensor([[1.0, 2.0, 3.0, 4.0, 10.0]])
+    skilled = torch.tensor([[0.1, 0.2, 0.3, 0.2, 0.2]])
+    non_skilled = torch.tensor([[0.25, 0.25, 0.25, 0.25]])
+    # Eq. 3.3 by hand: 0.1 + 0.4 + 0.9 + 0.8 + 2.0 = 4.2 and (1 + 2 + 3 + 4) / 4 = 2.5
+    assert ph.state_values(q, skilled).item() == pytest.approx(4.2)
+    assert ph.state_values(q, non_skilled).item() == pytest.approx(2.5)
+
+
+def test_the_non_skilled_actor_has_no_special_action():
+    assert ph.Actor(ph.N_UNION - 1)(torch.zeros(2, 4, 42, 42)).shape == (2, 4)
+    assert ph.Actor(ph.N_UNION)(torch.zeros(2, 4, 42, 42)).shape == (2, 5)
+    assert ph.MyWayHome.__init__.__code__  # action tables below
+    assert ph.ACTIONS[:4] == [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 0]]
+    assert ph.SPECIAL[1] == [1, 0, 0, 1] and ph.SPECIAL[3] == [0, 0, 0, 1]
+
+
+def test_cells_and_keys():
+    assert ph.cell_of(160.0, -704.0) == (0, 0)
+    assert ph.cell_of(1119.9, 127.9) == (29, 25)
+    assert ph.cell_of(240.0, -176.0) == (2, 16)  # (80 // 32, 528 // 32)
+    assert ph.cell_of(5000.0, -5000.0) == (29, 0)  # clipped to the grid
+    assert ph.count_key((2, 16), 3, (3, 16), state_action=False) == (3, 16, 0)
+    assert ph.count_key((2, 16), 3, (3, 16), state_action=True) == (2, 16, 3)
+
+
+def test_counts_bonus_and_sharing():
+    ind = ph.CountCuriosity("independent", False, 1)
+    assert [ind.step(0, 0, (1, 1, 0)) for _ in range(4)] == pytest.approx([1, 1 / 2 ** 0.5, 1 / 3 ** 0.5, 0.5])
+    assert ind.step(1, 0, (1, 1, 0)) == 1.0  # the other agent's table is its own
+    cen = ph.CountCuriosity("centralized", False, 1)
+    cen.step(0, 0, (1, 1, 0))
+    assert cen.step(1, 0, (1, 1, 0)) == pytest.approx(1 / 2 ** 0.5)
+
+
+def test_tree_filter_drops_the_skilled_steps_up_to_the_last_special_one():
+    c = ph.CountCuriosity("centralized", True, 1)
+    a, b, s, d, e = (1, 1, 0), (2, 1, 0), (3, 1, 4), (4, 1, 0), (5, 1, 0)
+    c.step(0, 0, a)
+    c.step(0, 0, b)
+    c.step(0, 0, s, special=True)
+    c.step(0, 0, d)
+    assert c.views[1].sum() == 0  # held back until the episode ends
+    c.step(0, 0, e, done=True)
+    assert c.views[1][d] == 1 and c.views[1][e] == 1
+    assert c.views[1][a] == c.views[1][b] == c.views[1][s] == 0
+    assert all(c.views[0][k] == 1 for k in (a, b, s, d, e))
+    c.step(1, 0, a)  # the non-skilled agent's own steps count in both views
+    assert c.views[0][a] == 2 and c.views[1][a] == 1
+
+
+def test_gae_bootstraps_truncations_and_not_terminals():
+    r = np.array([[0.0], [1.0]], np.float32)
+    v = np.array([[0.5], [0.5]], np.float32)
+    nv = np.array([[0.5], [2.0]], np.float32)
+    term = np.array([[0.0], [1.0]], np.float32)
+    adv = ph.gae(r, v, nv, term, term, 0.9, 1.0)
+    assert adv[1, 0] == pytest.approx(0.5)  # 1 - 0.5, no bootstrap
+    assert adv[0, 0] == pytest.approx(0.0 + 0.9 * 0.5 - 0.5 + 0.9 * 0.5)
+    trunc = ph.gae(r, v, nv, np.zeros_like(term), term, 0.9, 1.0)
+    assert trunc[1, 0] == pytest.approx(1.0 + 0.9 * 2.0 - 0.5)
+
+
+@pytest.mark.parametrize("config, setup, expected", [
+    ("PPO", 3, ("independent", "none", "state", False, "counts")),
+    ("IC_IC", 1, ("independent", "independent", "state", False, "counts")),
+    ("IC_CC", 1, ("independent", "centralized", "state", False, "counts")),
+    ("CC_IC", 3, ("uvfa", "independent", "state", False, "counts")),
+    ("CC_IC", 2, ("centralized", "independent", "state", False, "counts")),
+    ("CC_CC_sh", 3, ("uvfa", "centralized", "state", False, "counts")),
+    ("CC_CC_sh_action", 3, ("uvfa", "centralized", "state-action", False, "counts")),
+    ("CC_CC_sh_action_filter", 3, ("uvfa", "centralized", "state-action", True, "counts")),
+])
+def test_presets(config, setup, expected):
+    args = ph.resolve_args(ph.Args(config=config, setup=setup))
+    assert (args.critic, args.curiosity, args.curiosity_input, args.tree_filter, args.curiosity_type) == expected
+
+
+def test_explicit_flags_override_a_preset():
+    args = ph.resolve_args(ph.Args(config="CC_CC_sh_action_filter", critic="centralized", tree_filter=False))
+    assert (args.critic, args.tree_filter, args.curiosity_input) == ("centralized", False, "state-action")
+
+
+def test_setup_defaults():
+    assert (ph.resolve_args(ph.Args(setup=3)).num_envs_per_agent, ph.resolve_args(ph.Args(setup=3)).max_episode_steps) == (3, 2600)
+    assert (ph.resolve_args(ph.Args(setup=1)).num_envs_per_agent, ph.resolve_args(ph.Args(setup=2)).max_episode_steps) == (1, 2100)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--beta", "-1"], "--beta must not be negative"),
+    (["--num-steps", "0"], "--num-steps must be positive"),
+    (["--tree-filter", "True", "--curiosity", "independent"], "--tree-filter needs --curiosity centralized"),
+    (["--curiosity-type", "rnd", "--tree-filter", "False"], "--curiosity-input state-action needs --curiosity-type counts"),
+    (["--gamma", "1.5"], "--gamma must be in [0, 1]"),
+])
+def test_bad_input_is_one_line(argv, message, capsys, monkeypatch):
+    monkeypatch.setattr(ph, "make_envs", ph.make_agent_envs, raising=False)  # the helper patches make_envs
+    monkeypatch.setattr(ph, "make_agent_envs", lambda *a, **k: pytest.fail("an env was built"))
+    assert_one_line_error(ph, argv, message, capsys, monkeypatch)
+
+
+TINY = ["--num-steps", "8", "--total-timesteps", "32", "--num-envs-per-agent", "2", "--obs-norm-init-steps", "4",
+        "--progress-interval", "1000", "--no-save-images"]
+
+
+@pytest.mark.parametrize("extra", [
+    ["--config", "PPO"],
+    ["--config", "IC_IC"],
+    ["--config", "IC_CC", "--setup", "1", "--curiosity-type", "rnd"],
+    ["--config", "CC_IC", "--setup", "2", "--curiosity-type", "rnd"],
+    ["--config", "CC_CC_sh"],
+    ["--config", "CC_CC_sh_action_filter"],
+    ["--critic", "centralized", "--curiosity", "centralized", "--curiosity-type", "counts", "--setup", "1"],
+])
+def test_smoke_runs(extra, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    summary = run_main(ph, TINY + extra + ["--map-dir", str(tmp_path / "maps"), "--run-name", "r"])
+    assert summary["global_step"] == 32 and summary["agent_steps_total"] == 64  # 2 updates of 8 steps x 2 envs
+    run = tmp_path / "runs" / "r"
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert len(rows) == 2 and "skilled/success_rate" in rows[-1] and "non_skilled/entropy" in rows[-1]
+    maps = np.load(run / "maps.npz")
+    assert maps["visits_skilled"].shape == (30, 26) and maps["visits_skilled"].sum() == 32
+    assert set(maps.files) >= {"value_diff", "advantage_dominance_skilled", "advantage_dominance_non_skilled"}
