@@ -528,12 +528,21 @@ def layer_init(layer, std=np.sqrt(2), bias_const=0.0):
     return layer
 
 
+class ChannelsLast(nn.Module):
+    """Why: on this CPU the convolutions' forward + backward run about 2x faster in channels-last
+    memory layout (measured on a batch of 150 42x42x4 frames)."""
+
+    def forward(self, x):
+        return x.contiguous(memory_format=torch.channels_last)
+
+
 def conv_trunk(in_channels=4):
     """Table 3.1: 4 x [Conv 3x3 s2 p1, 32 ch, ELU] on 42x42 -> 32 x 3 x 3, then Dense 256 ELU."""
-    layers = []
+    layers = [ChannelsLast()]
     for c_in in (in_channels, 32, 32, 32):
         layers += [layer_init(nn.Conv2d(c_in, 32, 3, stride=2, padding=1)), nn.ELU()]
-    return nn.Sequential(*layers, nn.Flatten(), layer_init(nn.Linear(32 * 3 * 3, 256)), nn.ELU())
+    trunk = nn.Sequential(*layers, nn.Flatten(), layer_init(nn.Linear(32 * 3 * 3, 256)), nn.ELU())
+    return trunk.to(memory_format=torch.channels_last)
 
 
 class Actor(nn.Module):
