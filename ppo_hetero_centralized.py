@@ -582,7 +582,8 @@ class Critic(nn.Module):
         """obs: (B, 4, 42, 42), or (T, N, 4, 42, 42) for uvfa, with prev_action (T, N) in the
         union space (-1 at an episode start), agent_id (int) and starts (T, N), 1 where a new
         episode begins (the LSTM state is cleared there). Returns ext, int and the new state;
-        `states`, a list, collects the state after every step."""
+        `states`, a dict, collects the state after t for every t followed by an episode start
+        and for the last step."""
         if self.kind != "uvfa":
             h = self.trunk(obs)
             return self.ext(h), self.int(h), None
@@ -592,14 +593,16 @@ class Critic(nn.Module):
         ident = torch.zeros(T, N, 2)
         ident[..., agent_id] = 1.0
         x = torch.cat([h, prev, ident], dim=-1)
+        # one LSTM call per stretch without an episode start (starts are rare: episodes are long)
+        cuts = [0] + [t for t in range(1, T) if bool(starts[t].any())] + [T]
         outs = []
-        for t in range(T):
-            keep = (1.0 - starts[t]).view(1, N, 1)
+        for a, b in zip(cuts, cuts[1:]):
+            keep = (1.0 - starts[a]).view(1, N, 1)
             state = (state[0] * keep, state[1] * keep)
-            out, state = self.lstm(x[t:t + 1], state)
+            out, state = self.lstm(x[a:b], state)
             outs.append(out)
             if states is not None:
-                states.append(state)
+                states[b - 1] = state
         h = self.post(torch.cat(outs).reshape(T * N, -1))
         return self.ext(h).reshape(T, N, -1), self.int(h).reshape(T, N, -1), state
 
@@ -1050,7 +1053,7 @@ def critic_values(critic, b, probs, agent_id, state0):
     obs = torch.as_tensor(b["obs"])
     T, N = obs.shape[:2]
     if critic.kind == "uvfa":
-        states = []
+        states = {}
         q_ext, q_int, state = critic(obs, torch.as_tensor(b["prev"]), agent_id, torch.as_tensor(b["start"]), state0,
                                      states=states)
         return state_values(q_ext, probs), state_values(q_int, probs), states
@@ -1082,12 +1085,12 @@ def rollout_values(critic, actor, b, last_obs, last_prev, agent_id):
     v_ext, v_int, states = critic_values(critic, b, probs, agent_id, b["lstm0"])
     next_ext, next_int = torch.zeros(T, N), torch.zeros(T, N)
     next_ext[:-1], next_int[:-1] = v_ext[1:], v_int[1:]
-    end_state = states[-1] if states else None
+    end_state = states[T - 1] if states else None
     e, i = single_values(critic, actor, torch.as_tensor(last_obs), torch.as_tensor(last_prev), agent_id, end_state)
     next_ext[-1], next_int[-1] = e, i
     for (t, n), final in b["final_obs"].items():  # truncated: bootstrap from the real last obs
         state = None
-        if states:
+        if states:  # a truncation at t is followed by a start at t + 1, so the state is kept
             state = (states[t][0][:, n:n + 1], states[t][1][:, n:n + 1])
         e, i = single_values(critic, actor, torch.as_tensor(final)[None], torch.as_tensor(b["act"][t, n:n + 1]),
                              agent_id, state)
