@@ -99,6 +99,8 @@ class Args:
     """updates between two checkpoints (with --save-model)"""
     progress_interval: float = 10.0
     """seconds between two progress lines"""
+    map_interval: int = 10
+    """updates between two passes that add to the value-difference map"""
     save_images: bool = True
     """if toggled, the visitation, value-difference and advantage maps are also saved as PNG"""
 
@@ -493,7 +495,8 @@ def resolve_args(args):
     if args.num_envs_per_agent is None:
         args.num_envs_per_agent = 3 if args.setup == 3 else 1
     for name in ("num_envs_per_agent", "num_steps", "update_epochs", "max_episode_steps", "frame_skip",
-                 "total_episodes", "learning_rate", "progress_interval", "checkpoint_interval", "rnd_features"):
+                 "total_episodes", "learning_rate", "progress_interval", "checkpoint_interval", "rnd_features",
+                 "map_interval"):
         if getattr(args, name) <= 0:
             raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     for name in ("beta", "ent_coef", "clip_coef", "max_grad_norm", "obs_norm_init_steps", "torch_threads"):
@@ -982,18 +985,20 @@ def train(args):
             logs[f"{AGENTS[k]}/intrinsic_reward_raw"] = float(raw.mean())
             logs[f"{AGENTS[k]}/intrinsic_reward"] = float(b["r_int"].mean())
             logs[f"{AGENTS[k]}/beta"] = beta
-        # where the agents' value estimates differ (Fig. 3.1b), on the states both critics see
+        # where the agents' value estimates differ (Fig. 3.1b), on the states both critics see;
+        # every --map-interval updates, as it costs two more passes of both networks
         with torch.no_grad():
-            for k in range(2):
-                o = torch.as_tensor(buf[k]["obs"]).reshape((T * N, 4, 42, 42))
-                v = [critic_values(critics[j], buf[k], torch.softmax(actors[j](o), -1).reshape(T, N, -1), j,
-                                   buf[k]["lstm0"])[0].numpy() for j in range(2)]
-                diff = v[0] - v[1]
-                for t in range(T):
-                    for i in range(N):
-                        c = tuple(buf[k]["cells"][t, i])
-                        vdiff_sum[c] += diff[t, i]
-                        vdiff_n[c] += 1
+            if update % args.map_interval == 0 or update == 1:
+                for k in range(2):
+                    o = torch.as_tensor(buf[k]["obs"]).reshape((T * N, 4, 42, 42))
+                    v = [critic_values(critics[j], buf[k], torch.softmax(actors[j](o), -1).reshape(T, N, -1), j,
+                                       buf[k]["lstm0"])[0].numpy() for j in range(2)]
+                    diff = v[0] - v[1]
+                    for t in range(T):
+                        for i in range(N):
+                            c = tuple(buf[k]["cells"][t, i])
+                            vdiff_sum[c] += diff[t, i]
+                            vdiff_n[c] += 1
 
         # PPO: each actor on its own data; the critic one step per agent's batch -----------------
         for k in range(2):
