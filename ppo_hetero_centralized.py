@@ -93,6 +93,8 @@ class Args:
     """the wandb project name"""
     wandb_entity: Optional[str] = None
     """the entity (team) of the wandb project"""
+    resume: Optional[str] = None
+    """path of a checkpoint to continue from (the run goes on in that checkpoint's folder)"""
     save_model: bool = False
     """if toggled, a checkpoint is written every --checkpoint-interval updates and at the end"""
     checkpoint_interval: int = 100
@@ -480,6 +482,10 @@ class ConfigError(Exception):
     """Bad input, reported in one line before any heavy work starts."""
 
 
+RESUME_MUST_MATCH = ("setup", "spawn", "critic", "curiosity", "curiosity_type", "curiosity_input", "tree_filter",
+                     "num_envs_per_agent", "num_steps", "rnd_features")
+
+
 def resolve_args(args):
     """Fill what the preset and the setup decide, then check; raises ConfigError."""
     critic, curiosity, cur_input, tree = PRESETS[args.config]
@@ -514,6 +520,14 @@ def resolve_args(args):
                           "(the filter acts on the non-skilled agent's view of shared counts)")
     if args.curiosity_type == "rnd" and args.curiosity_input == "state-action" and args.curiosity != "none":
         raise ConfigError("--curiosity-input state-action needs --curiosity-type counts")
+    if args.resume is not None:
+        if not os.path.isfile(args.resume):
+            raise ConfigError(f"--resume: no checkpoint at {args.resume}")
+        saved = torch.load(args.resume, weights_only=False)["args"]
+        for name in RESUME_MUST_MATCH:
+            if saved[name] != getattr(args, name):
+                raise ConfigError(f"--resume: the checkpoint has --{name.replace('_', '-')} {saved[name]}, "
+                                  f"this run {getattr(args, name)}; resume with the same setup")
     if not os.path.exists(STOCK_WAD):
         raise ConfigError(f"the vizdoom package has no {STOCK_WAD}; reinstall it: pip install vizdoom")
     if args.track:
@@ -658,6 +672,13 @@ class IntrinsicReturnNorm:
         self.rms.update(G.reshape(-1))
         return r_int / np.sqrt(self.rms.var + 1e-8)
 
+    def state_dict(self):
+        return {"G": self.G, "rms": self.rms.state_dict()}
+
+    def load_state_dict(self, state):
+        self.G = state["G"]
+        self.rms.load_state_dict(state["rms"])
+
 
 def count_key(cell_before, action, cell_after, state_action):
     """The counts key: the cell after the step, or (the cell before it, the union action)."""
@@ -734,6 +755,17 @@ class RNDCuriosity:
     def observe(self, agent, frames):
         self.norms[self.index(agent)].update(frames)
 
+    def state_dict(self):
+        return {"models": [m.state_dict() for m in self.models], "optimizers": [o.state_dict() for o in self.optimizers],
+                "norms": [n.state_dict() for n in self.norms]}
+
+    def load_state_dict(self, state):
+        for m, o, n, ms, os_, ns in zip(self.models, self.optimizers, self.norms,
+                                        state["models"], state["optimizers"], state["norms"]):
+            m.load_state_dict(ms)
+            o.load_state_dict(os_)
+            n.load_state_dict(ns)
+
     def bonus(self, agent, frames):
         with torch.no_grad():
             return self.models[self.index(agent)](self._input(agent, frames)).numpy()
@@ -769,6 +801,13 @@ class AgentTracker:
             self.episodes_to_90 = self.episodes
         if self.episodes_to_80_opt is None and len(self.opt) == 100 and self.opt_rate() >= 0.8:
             self.episodes_to_80_opt = self.episodes
+
+    def state_dict(self):
+        return {k: (list(v) if isinstance(v, deque) else v) for k, v in vars(self).items()}
+
+    def load_state_dict(self, state):
+        for k, v in state.items():
+            setattr(self, k, deque(v, maxlen=100) if isinstance(v, list) else v)
 
     def success_rate(self):
         return float(np.mean(self.success)) if self.success else float("nan")
@@ -840,11 +879,14 @@ def train(args):
     torch.manual_seed(args.seed)
     if args.torch_threads > 0:
         torch.set_num_threads(args.torch_threads)
-    run_name = args.run_name or f"setup{args.setup}_{args.spawn}__{args.config}__{args.seed}__{int(time.time())}"
-    run_dir = os.path.join("runs", run_name)
-    os.makedirs(run_dir, exist_ok=True)
-    with open(os.path.join(run_dir, "config.json"), "w") as f:
-        json.dump(vars(args), f, indent=2)
+    if args.resume:
+        run_dir = os.path.dirname(args.resume)
+    else:
+        run_name = args.run_name or f"setup{args.setup}_{args.spawn}__{args.config}__{args.seed}__{int(time.time())}"
+        run_dir = os.path.join("runs", run_name)
+        os.makedirs(run_dir, exist_ok=True)
+        with open(os.path.join(run_dir, "config.json"), "w") as f:
+            json.dump(vars(args), f, indent=2)
     wad = map_path(args)
     N, T = args.num_envs_per_agent, args.num_steps
     envs = [make_agent_envs(args, wad, skilled=(k == 0)) for k in range(2)]
@@ -869,6 +911,25 @@ def train(args):
     adv_int_sum = [np.zeros(GRID) for _ in AGENTS]
     adv_n = [np.zeros(GRID) for _ in AGENTS]
 
+    global_step = update = 0
+    if args.resume:
+        ckpt = torch.load(args.resume, weights_only=False)
+        global_step, update = ckpt["global_step"], ckpt["update"]
+        for module, state in zip(actors + critics + actor_opts + critic_opts,
+                                 ckpt["actors"] + ckpt["critics"] + ckpt["actor_optimizers"] + ckpt["critic_optimizers"]):
+            module.load_state_dict(state)
+        if counts is not None:
+            counts.views = ckpt["counts"]
+        if rnd is not None:
+            rnd.load_state_dict(ckpt["rnd"])
+        for norm, state in zip(int_norm, ckpt["int_norm"]):
+            norm.load_state_dict(state)
+        for tracker, state in zip(trackers, ckpt["trackers"]):
+            tracker.load_state_dict(state)
+        visits, vdiff_sum, vdiff_n, adv_ext_sum, adv_int_sum, adv_n = ckpt["maps"]
+        random.setstate(ckpt["rng"]["python"])
+        np.random.set_state(ckpt["rng"]["numpy"])
+        torch.set_rng_state(ckpt["rng"]["torch"])
     run_logger = RunLogger(args, run_dir)
     stop_flag = StopFlag()
 
@@ -888,15 +949,18 @@ def train(args):
     lstm_state = [critics[0].initial_state(N) if args.critic == "uvfa" else None for _ in AGENTS]
     ep_len = [np.zeros(N, np.int64) for _ in AGENTS]
     ep_shortcut = [np.zeros(N, bool) for _ in AGENTS]
-    global_step = update = 0
-    start_time = time.time()
+    start_step, start_time = global_step, time.time()
 
     def checkpoint_state():
+        """Everything a resumed run needs; the episodes in flight are not saved (they restart)."""
         return {"args": vars(args), "update": update, "global_step": global_step,
                 "actors": [a.state_dict() for a in actors], "actor_optimizers": [o.state_dict() for o in actor_opts],
                 "critics": [c.state_dict() for c in critics], "critic_optimizers": [o.state_dict() for o in critic_opts],
                 "counts": counts.views if counts is not None else None,
-                "episodes": [t.episodes for t in trackers]}
+                "rnd": rnd.state_dict() if rnd is not None else None,
+                "int_norm": [n.state_dict() for n in int_norm], "trackers": [t.state_dict() for t in trackers],
+                "maps": (visits, vdiff_sum, vdiff_n, adv_ext_sum, adv_int_sum, adv_n),
+                "rng": {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}}
 
     def done_training():
         eps = min(t.episodes for t in trackers)
@@ -1006,7 +1070,7 @@ def train(args):
             if rnd is not None and args.curiosity != "none":
                 logs[f"{AGENTS[k]}/rnd_loss"] = rnd.update(k, buf[k]["frames"].reshape(T * N, 1, 42, 42), args.max_grad_norm)
 
-        sps = global_step * 2 / max(time.time() - start_time, 1e-9)
+        sps = (global_step - start_step) * 2 / max(time.time() - start_time, 1e-9)
         for k in range(2):
             tr = trackers[k]
             logs.update({f"{AGENTS[k]}/success_rate": tr.success_rate(), f"{AGENTS[k]}/steps_to_goal": tr.steps_to_goal(),
@@ -1039,7 +1103,8 @@ def train(args):
         "critic": args.critic, "curiosity": args.curiosity, "curiosity_type": args.curiosity_type,
         "curiosity_input": args.curiosity_input, "tree_filter": args.tree_filter,
         "global_step": global_step, "agent_steps_total": 2 * global_step, "updates": update, "interrupted": stopped,
-        "wall_time_s": time.time() - start_time, "SPS": 2 * global_step / max(time.time() - start_time, 1e-9),
+        "wall_time_s": time.time() - start_time,
+        "SPS": 2 * (global_step - start_step) / max(time.time() - start_time, 1e-9),
     }
     for k in range(2):
         tr = trackers[k]
@@ -1153,7 +1218,7 @@ class RunLogger:
 
     def __init__(self, args, run_dir):
         self.args = args
-        self.metrics = open(os.path.join(run_dir, "metrics.jsonl"), "w")
+        self.metrics = open(os.path.join(run_dir, "metrics.jsonl"), "a" if args.resume else "w")
         self.wandb = None
         if args.track:
             import wandb

@@ -260,3 +260,52 @@ def test_uvfa_lstm_in_stretches_equals_step_by_step():
         if t == 2:
             assert torch.allclose(state[0], states[2][0], atol=1e-6)
     assert torch.allclose(state[1], last[1], atol=1e-6)
+
+
+def test_checkpoint_resume_and_a_refused_resume(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    first = TINY + ["--map-dir", str(tmp_path / "maps"), "--run-name", "r", "--save-model", "--checkpoint-interval", "1"]
+    run_main(ph, first)
+    path = tmp_path / "runs" / "r" / "checkpoint.pt"
+    ckpt = torch.load(path, weights_only=False)
+    # the skilled view counts both agents' steps; the non-skilled one its own (the skilled
+    # agent's are held back by the tree filter until its episodes end)
+    assert ckpt["update"] == 2 and ckpt["global_step"] == 32
+    assert ckpt["counts"][0].sum() == 64 and ckpt["counts"][1].sum() == 32
+    more = [a if a != "32" else "64" for a in TINY] + ["--map-dir", str(tmp_path / "maps"), "--resume", str(path),
+                                                      "--save-model"]
+    summary = run_main(ph, more)
+    assert summary["global_step"] == 64 and summary["updates"] == 4
+    rows = (tmp_path / "runs" / "r" / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(r)["update"] for r in rows] == [1, 2, 3, 4]
+    after = torch.load(path, weights_only=False)
+    assert after["counts"][0].sum() == 128  # the counts carried over
+    assert run_main(ph, more + ["--setup", "1"]) == 2
+
+
+def test_sigterm_stops_after_the_update_and_writes_a_checkpoint(tmp_path, monkeypatch):
+    import os
+    import signal
+    monkeypatch.chdir(tmp_path)
+    calls = []
+    real = ph.ppo_update
+
+    def update_then_signal(*a, **k):
+        calls.append(1)
+        if len(calls) == 2:  # during the first update's second agent
+            os.kill(os.getpid(), signal.SIGTERM)
+        return real(*a, **k)
+
+    monkeypatch.setattr(ph, "ppo_update", update_then_signal)
+    argv = [a if a != "32" else "1600" for a in TINY] + ["--map-dir", str(tmp_path / "maps"), "--run-name", "s"]
+    summary = run_main(ph, argv)
+    assert summary["interrupted"] and summary["updates"] == 1
+    assert (tmp_path / "runs" / "s" / "checkpoint.pt").exists()
+
+
+def test_wandb_offline(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    summary = run_main(ph, TINY + ["--map-dir", str(tmp_path / "maps"), "--run-name", "w", "--track"])
+    assert summary["global_step"] == 32
+    assert list((tmp_path / "runs" / "w" / "wandb").glob("offline-run-*"))
