@@ -852,7 +852,8 @@ def gae(rewards, values, next_values, terminals, ends, gamma, lam):
 
 
 def save_maps(run_dir, maps, save_images):
-    np.savez(os.path.join(run_dir, "maps.npz"), **maps)
+    for name, grid in maps.items():  # one .npy per map, as benchmarks/plots.py heatmaps reads them
+        np.save(os.path.join(run_dir, f"{name}.npy"), grid)
     if not save_images:
         return
     try:

@@ -233,9 +233,10 @@ def test_smoke_runs(extra, tmp_path, monkeypatch):
     run = tmp_path / "runs" / "r"
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert len(rows) == 2 and "skilled/success_rate" in rows[-1] and "non_skilled/entropy" in rows[-1]
-    maps = np.load(run / "maps.npz")
-    assert maps["visits_skilled"].shape == (30, 26) and maps["visits_skilled"].sum() == 32
-    assert set(maps.files) >= {"value_diff", "advantage_dominance_skilled", "advantage_dominance_non_skilled"}
+    visits = np.load(run / "visits_skilled.npy")
+    assert visits.shape == (30, 26) and visits.sum() == 32
+    for name in ("visits_non_skilled", "value_diff", "advantage_dominance_skilled", "advantage_dominance_non_skilled"):
+        assert np.load(run / f"{name}.npy").shape == (30, 26)
 
 
 def test_uvfa_lstm_in_stretches_equals_step_by_step():
