@@ -85,7 +85,7 @@ class Args:
     """the run folder's name under runs/; default setup{S}_{spawn}__{config}__{seed}__{unix time}"""
     seed: int = 1
     """seed of python, numpy, torch and the games (env i of agent k: seed + 10000 * (k * n + i))"""
-    torch_threads: int = 1
+    torch_threads: int = 2
     """torch threads (0 = torch's default)"""
     track: bool = False
     """if toggled, the run is tracked with Weights and Biases (works with WANDB_MODE=offline)"""
@@ -880,6 +880,7 @@ def train(args):
     torch.manual_seed(args.seed)
     if args.torch_threads > 0:
         torch.set_num_threads(args.torch_threads)
+    torch.distributions.Distribution.set_default_validate_args(False)  # checks cost ~30% of a small forward
     if args.resume:
         run_dir = os.path.dirname(args.resume)
     else:
@@ -1151,8 +1152,7 @@ def rollout_values(critic, actor, b, last_obs, last_prev, agent_id):
     """Values of the rollout's states, the values of the states after them (V(real last obs) at
     truncations, V(s_T) after the last step) and the LSTM state that the next rollout starts from."""
     T, N = b["act"].shape
-    obs = torch.as_tensor(b["obs"])
-    probs = torch.softmax(actor(obs.reshape((T * N,) + obs.shape[2:])), -1).reshape(T, N, -1)
+    probs = torch.as_tensor(b["probs"])  # the actor has not changed since the rollout
     v_ext, v_int, states = critic_values(critic, b, probs, agent_id, b["lstm0"])
     next_ext, next_int = torch.zeros(T, N), torch.zeros(T, N)
     next_ext[:-1], next_int[:-1] = v_ext[1:], v_int[1:]
