@@ -87,6 +87,8 @@ class Args:
     """seed of python, numpy, torch and the games (env i of agent k: seed + 10000 * (k * n + i))"""
     torch_threads: int = 2
     """torch threads (0 = torch's default)"""
+    bf16: bool = False
+    """if toggled, the actors' and critics' conv trunks run in bfloat16 autocast (faster on CPUs with AMX)"""
     track: bool = False
     """if toggled, the run is tracked with Weights and Biases (works with WANDB_MODE=offline)"""
     wandb_project_name: str = "im-sample-efficiency"
@@ -553,19 +555,30 @@ class ChannelsLast(nn.Module):
         return x.contiguous(memory_format=torch.channels_last)
 
 
-def conv_trunk(in_channels=4):
-    """Table 3.1: 4 x [Conv 3x3 s2 p1, 32 ch, ELU] on 42x42 -> 32 x 3 x 3, then Dense 256 ELU."""
-    layers = [ChannelsLast()]
-    for c_in in (in_channels, 32, 32, 32):
-        layers += [layer_init(nn.Conv2d(c_in, 32, 3, stride=2, padding=1)), nn.ELU()]
-    trunk = nn.Sequential(*layers, nn.Flatten(), layer_init(nn.Linear(32 * 3 * 3, 256)), nn.ELU())
-    return trunk.to(memory_format=torch.channels_last)
+class ConvTrunk(nn.Sequential):
+    """Table 3.1: 4 x [Conv 3x3 s2 p1, 32 ch, ELU] on 42x42 -> 32 x 3 x 3, then Dense 256 ELU.
+    bf16: the trunk runs under bfloat16 autocast (weights, gradients and everything after the
+    trunk stay float32); why: about 2x on the update on CPUs with AMX / AVX512-BF16."""
+
+    def __init__(self, in_channels=4, bf16=False):
+        layers = [ChannelsLast()]
+        for c_in in (in_channels, 32, 32, 32):
+            layers += [layer_init(nn.Conv2d(c_in, 32, 3, stride=2, padding=1)), nn.ELU()]
+        super().__init__(*layers, nn.Flatten(), layer_init(nn.Linear(32 * 3 * 3, 256)), nn.ELU())
+        self.bf16 = bf16
+        self.to(memory_format=torch.channels_last)
+
+    def forward(self, x):
+        if not self.bf16:
+            return super().forward(x)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            return super().forward(x).float()
 
 
 class Actor(nn.Module):
-    def __init__(self, n_actions):
+    def __init__(self, n_actions, bf16=False):
         super().__init__()
-        self.net = nn.Sequential(conv_trunk(), layer_init(nn.Linear(256, n_actions), std=0.01))
+        self.net = nn.Sequential(ConvTrunk(bf16=bf16), layer_init(nn.Linear(256, n_actions), std=0.01))
 
     def forward(self, obs):
         return self.net(obs)
@@ -576,10 +589,10 @@ class Critic(nn.Module):
     over the union of actions, (B, 5) each. uvfa adds the agent id and previous action and an
     LSTM(128), and takes sequences (T, N, ...) with the LSTM state of their first step."""
 
-    def __init__(self, kind):
+    def __init__(self, kind, bf16=False):
         super().__init__()
         self.kind = kind
-        self.trunk = conv_trunk()
+        self.trunk = ConvTrunk(bf16=bf16)
         width = 1 if kind == "independent" else N_UNION
         if kind == "uvfa":
             self.lstm = nn.LSTM(256 + N_UNION + 2, 128)
@@ -894,12 +907,12 @@ def train(args):
     envs = [make_agent_envs(args, wad, skilled=(k == 0)) for k in range(2)]
     n_actions = [N_UNION, N_UNION - 1]
 
-    actors = [Actor(n) for n in n_actions]
+    actors = [Actor(n, args.bf16) for n in n_actions]
     actor_opts = [torch.optim.Adam(a.parameters(), lr=args.learning_rate, eps=1e-5) for a in actors]
     if args.critic == "independent":
-        critics = [Critic("independent"), Critic("independent")]
+        critics = [Critic("independent", args.bf16), Critic("independent", args.bf16)]
     else:
-        critics = [Critic(args.critic)] * 2
+        critics = [Critic(args.critic, args.bf16)] * 2
     critic_opts = [torch.optim.Adam(c.parameters(), lr=args.learning_rate, eps=1e-5) for c in critics]
     if critics[0] is critics[1]:
         critic_opts[1] = critic_opts[0]
@@ -932,7 +945,7 @@ def train(args):
         random.setstate(ckpt["rng"]["python"])
         np.random.set_state(ckpt["rng"]["numpy"])
         torch.set_rng_state(ckpt["rng"]["torch"])
-    run_logger = RunLogger(args, run_dir)
+    run_logger = RunLogger(args, run_dir, update if args.resume else None)
     stop_flag = StopFlag()
 
     obs, pos, prev_act = [], [], []
@@ -1217,9 +1230,16 @@ def ppo_update(actor, actor_opt, critic, critic_opt, b, args, agent_id):
 class RunLogger:
     """metrics.jsonl (one line per update), optional wandb, and the progress line."""
 
-    def __init__(self, args, run_dir):
+    def __init__(self, args, run_dir, resume_update=None):
         self.args = args
-        self.metrics = open(os.path.join(run_dir, "metrics.jsonl"), "a" if args.resume else "w")
+        path = os.path.join(run_dir, "metrics.jsonl")
+        if resume_update is not None and os.path.exists(path):
+            # lines after the checkpoint were logged by the run that stopped; this run redoes them
+            with open(path) as f:
+                kept = [line for line in f if line.strip() and json.loads(line)["update"] <= resume_update]
+            with open(path, "w") as f:
+                f.writelines(kept)
+        self.metrics = open(path, "a" if args.resume else "w")
         self.wandb = None
         if args.track:
             import wandb

@@ -224,6 +224,7 @@ TINY = ["--num-steps", "8", "--total-timesteps", "32", "--num-envs-per-agent", "
     ["--config", "CC_IC", "--setup", "2", "--curiosity-type", "rnd"],
     ["--config", "CC_CC_sh"],
     ["--config", "CC_CC_sh_action_filter"],
+    ["--config", "CC_CC_sh_action_filter", "--bf16"],
     ["--critic", "centralized", "--curiosity", "centralized", "--curiosity-type", "counts", "--setup", "1"],
 ])
 def test_smoke_runs(extra, tmp_path, monkeypatch):
@@ -237,6 +238,19 @@ def test_smoke_runs(extra, tmp_path, monkeypatch):
     assert visits.shape == (30, 26) and visits.sum() == 32
     for name in ("visits_non_skilled", "value_diff", "advantage_dominance_skilled", "advantage_dominance_non_skilled"):
         assert np.load(run / f"{name}.npy").shape == (30, 26)
+
+
+def test_bf16_trunk_is_close_to_float32_and_keeps_float32_weights():
+    torch.manual_seed(0)
+    actor = ph.Actor(5)
+    fast = ph.Actor(5, bf16=True)
+    fast.load_state_dict(actor.state_dict())
+    obs = torch.rand(16, 4, 42, 42)
+    h32, h16 = actor.net[0](obs), fast.net[0](obs)
+    assert h16.dtype == torch.float32 and not torch.equal(h32, h16)  # it did run in bfloat16
+    assert (h16 - h32).abs().max() < 0.03 * h32.abs().max()
+    fast(obs).sum().backward()
+    assert all(p.dtype == torch.float32 and p.grad is not None and p.grad.dtype == torch.float32 for p in fast.parameters())
 
 
 def test_uvfa_lstm_in_stretches_equals_step_by_step():
@@ -273,12 +287,15 @@ def test_checkpoint_resume_and_a_refused_resume(tmp_path, monkeypatch):
     # agent's are held back by the tree filter until its episodes end)
     assert ckpt["update"] == 2 and ckpt["global_step"] == 32
     assert ckpt["counts"][0].sum() == 64 and ckpt["counts"][1].sum() == 32
+    # a run killed after its checkpoint had logged one more update; the resumed run redoes it
+    metrics = tmp_path / "runs" / "r" / "metrics.jsonl"
+    metrics.write_text(metrics.read_text() + json.dumps({"global_step": 48, "update": 3, "stale": True}) + "\n")
     more = [a if a != "32" else "64" for a in TINY] + ["--map-dir", str(tmp_path / "maps"), "--resume", str(path),
                                                       "--save-model"]
     summary = run_main(ph, more)
     assert summary["global_step"] == 64 and summary["updates"] == 4
     rows = (tmp_path / "runs" / "r" / "metrics.jsonl").read_text().splitlines()
-    assert [json.loads(r)["update"] for r in rows] == [1, 2, 3, 4]
+    assert [json.loads(r)["update"] for r in rows] == [1, 2, 3, 4] and "stale" not in rows[2]
     after = torch.load(path, weights_only=False)
     assert after["counts"][0].sum() == 128  # the counts carried over
     assert run_main(ph, more + ["--setup", "1"]) == 2
