@@ -965,6 +965,7 @@ def train(args):
     ep_len = [np.zeros(N, np.int64) for _ in AGENTS]
     ep_shortcut = [np.zeros(N, bool) for _ in AGENTS]
     start_step, start_time = global_step, time.time()
+    time_rollout = time_learn = 0.0  # where the wall time goes (summary.json)
 
     def checkpoint_state():
         """Everything a resumed run needs; the episodes in flight are not saved (they restart)."""
@@ -997,6 +998,7 @@ def train(args):
             buf[k]["lstm0"] = lstm_state[k]
 
         # Rollout: both agents step their own games -------------------------------------------
+        tick = time.perf_counter()
         for t in range(T):
             for k in range(2):
                 b = buf[k]
@@ -1035,6 +1037,8 @@ def train(args):
             global_step += N
 
         # Intrinsic rewards (Eq. 3.6), values (Eq. 3.3) and advantages (Eq. 3.2) ----------------
+        time_rollout += time.perf_counter() - tick
+        tick = time.perf_counter()
         logs = {}
         for k in range(2):
             b = buf[k]
@@ -1085,6 +1089,7 @@ def train(args):
             if rnd is not None and args.curiosity != "none":
                 logs[f"{AGENTS[k]}/rnd_loss"] = rnd.update(k, buf[k]["frames"].reshape(T * N, 1, 42, 42), args.max_grad_norm)
 
+        time_learn += time.perf_counter() - tick
         sps = (global_step - start_step) * 2 / max(time.time() - start_time, 1e-9)
         for k in range(2):
             tr = trackers[k]
@@ -1118,7 +1123,7 @@ def train(args):
         "critic": args.critic, "curiosity": args.curiosity, "curiosity_type": args.curiosity_type,
         "curiosity_input": args.curiosity_input, "tree_filter": args.tree_filter,
         "global_step": global_step, "agent_steps_total": 2 * global_step, "updates": update, "interrupted": stopped,
-        "wall_time_s": time.time() - start_time,
+        "wall_time_s": time.time() - start_time, "wall_time_rollout_s": time_rollout, "wall_time_learn_s": time_learn,
         "SPS": 2 * (global_step - start_step) / max(time.time() - start_time, 1e-9),
     }
     for k in range(2):

@@ -1,0 +1,95 @@
+"""Throughput of ppo_hetero_centralized.py (ViZDoom, two agents) on this machine.
+
+    python benchmarks/throughput_hetero.py            # 3 repeats of 4,500 steps per agent
+    python benchmarks/throughput_hetero.py --quick    # one short repeat (a smoke check)
+
+Measures, in total agent steps/s (both agents together):
+- raw: both agents' games as the script builds them (Setup 3 defaults: 3 games each, frame
+  skip 4, 42x42 frames, 4 stacked), random actions, no learning;
+- train: the script with its Setup 3 defaults, and with --bf16, as a subprocess (its
+  summary.json: SPS and how the wall time splits between the rollout and the learning).
+Repeats alternate between the measurements and medians are printed. The first seconds of a
+training run (building the maps, starting 6 games) count too, as they do for a user; runs of
+a few thousand steps therefore read a little lower than a long run. Run it on an idle machine.
+"""
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SCRIPT = "ppo_hetero_centralized"
+
+
+def raw_sps(steps, map_dir):
+    sys.path.insert(0, ROOT)
+    ph = __import__(SCRIPT)
+    args = ph.resolve_args(ph.Args(map_dir=map_dir))
+    wad = ph.map_path(args)
+    envs = [ph.make_agent_envs(args, wad, skilled=(k == 0)) for k in range(2)]
+    for k, e in enumerate(envs):
+        e.reset(seed=[1 + 10000 * (k * e.num_envs + i) for i in range(e.num_envs)])
+    rng = np.random.default_rng(0)
+    start, n = time.perf_counter(), 0
+    while n < 2 * steps:
+        for e in envs:
+            e.step(rng.integers(0, e.single_action_space.n, e.num_envs))
+            n += e.num_envs
+    sps = n / (time.perf_counter() - start)
+    for e in envs:
+        e.close()
+    return sps
+
+
+def train(steps, map_dir, extra=()):
+    with tempfile.TemporaryDirectory() as tmp:
+        cmd = [sys.executable, os.path.join(ROOT, f"{SCRIPT}.py"), "--total-timesteps", str(steps), "--run-name", "bench",
+               "--progress-interval", "1e9", "--no-save-images", "--map-dir", map_dir, *extra]
+        subprocess.run(cmd, cwd=tmp, check=True, stdout=subprocess.DEVNULL, env={**os.environ, "WANDB_MODE": "offline"})
+        with open(os.path.join(tmp, "runs", "bench", "summary.json")) as f:
+            s = json.load(f)
+    return s["SPS"], s["wall_time_learn_s"] / s["wall_time_s"]
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--steps", type=int, default=4500, help="steps per agent in each training run")
+    p.add_argument("--raw-steps", type=int, default=6000, help="steps per agent of random play")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--quick", action="store_true", help="one repeat of 300 steps per agent")
+    p.add_argument("--json", help="also write the medians here")
+    a = p.parse_args()
+    if a.quick:
+        a.steps, a.raw_steps, a.repeats = 300, 300, 1
+    if a.steps <= 0 or a.raw_steps <= 0 or a.repeats <= 0:
+        p.error("--steps, --raw-steps and --repeats must be positive")
+    rows = {"raw (random actions)": [], "train (defaults)": [], "train --bf16": []}
+    learn_frac = {"train (defaults)": [], "train --bf16": []}
+    with tempfile.TemporaryDirectory() as map_dir:
+        for _ in range(a.repeats):
+            rows["raw (random actions)"].append(raw_sps(a.raw_steps, map_dir))
+            for name, extra in (("train (defaults)", ()), ("train --bf16", ("--bf16",))):
+                sps, frac = train(a.steps, map_dir, extra)
+                rows[name].append(sps)
+                learn_frac[name].append(frac)
+    medians = {name: statistics.median(v) for name, v in rows.items()}
+    print(f"{SCRIPT}, Setup 3 defaults, {os.cpu_count()} cores, medians of {a.repeats}")
+    print("| what | agent steps/s (both agents) | share of the time in values + PPO update |")
+    print("|---|---|---|")
+    for name, m in medians.items():
+        frac = f"{statistics.median(learn_frac[name]):.0%}" if name in learn_frac else "-"
+        print(f"| {name} | {m:,.0f} | {frac} |")
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump({"medians": medians, "runs": rows, "learn_fraction": learn_frac}, f, indent=2)
+    return medians
+
+
+if __name__ == "__main__":
+    main()
