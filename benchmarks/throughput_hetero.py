@@ -7,7 +7,9 @@ Measures, in total agent steps/s (both agents together):
 - raw: both agents' games as the script builds them (Setup 3 defaults: 3 games each, frame
   skip 4, 42x42 frames, 4 stacked), random actions, no learning;
 - train: the script with its Setup 3 defaults, and with --bf16, as a subprocess (its
-  summary.json: SPS and how the wall time splits between the rollout and the learning).
+  summary.json: SPS and how the wall time splits between the rollout and the learning);
+- PPO update alone: both agents' `ppo_update` on random rollouts, timed: the ceiling that
+  4 epochs of the actor and the critic on every rollout put on any training run.
 Repeats alternate between the measurements and medians are printed. The first seconds of a
 training run (building the maps, starting 6 games) count too, as they do for a user; runs of
 a few thousand steps therefore read a little lower than a long run. Run it on an idle machine.
@@ -47,6 +49,37 @@ def raw_sps(steps, map_dir):
     return sps
 
 
+def update_bound_sps(bf16, repeats=5):
+    """Agent steps/s that the PPO update alone allows: both agents' ppo_update (4 epochs of the
+    actor and the UVFA critic on a rollout of 50 x 3 states each) on random data, timed. No
+    training run can be faster than this, whatever the games and the rollout cost."""
+    import torch
+
+    sys.path.insert(0, ROOT)
+    ph = __import__(SCRIPT)
+    args = ph.resolve_args(ph.Args(bf16=bf16))
+    torch.set_num_threads(args.torch_threads)
+    T, N = args.num_steps, args.num_envs_per_agent
+    critic = ph.Critic(args.critic, bf16)
+    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.learning_rate, eps=1e-5)
+    agents = []
+    for k, n in enumerate((ph.N_UNION, ph.N_UNION - 1)):
+        actor = ph.Actor(n, bf16)
+        b = {"obs": np.random.rand(T, N, 4, 42, 42).astype(np.float32), "act": np.random.randint(0, n, (T, N)),
+             "prev": np.random.randint(-1, n, (T, N)), "start": np.zeros((T, N), np.float32),
+             "logp": np.full((T, N), -np.log(n), np.float32), "adv": np.random.randn(T, N).astype(np.float32),
+             "ret_ext": np.random.rand(T, N).astype(np.float32), "ret_int": np.random.rand(T, N).astype(np.float32),
+             "lstm0": critic.initial_state(N)}
+        agents.append((actor, torch.optim.Adam(actor.parameters(), lr=args.learning_rate, eps=1e-5), b))
+    times = []
+    for _ in range(repeats + 1):  # the first one warms up
+        start = time.perf_counter()
+        for k, (actor, actor_opt, b) in enumerate(agents):
+            ph.ppo_update(actor, actor_opt, critic, critic_opt, b, args, k)
+        times.append(time.perf_counter() - start)
+    return 2 * T * N / statistics.median(times[1:])
+
+
 def train(steps, map_dir, extra=()):
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [sys.executable, os.path.join(ROOT, f"{SCRIPT}.py"), "--total-timesteps", str(steps), "--run-name", "bench",
@@ -69,11 +102,14 @@ def main():
         a.steps, a.raw_steps, a.repeats = 300, 300, 1
     if a.steps <= 0 or a.raw_steps <= 0 or a.repeats <= 0:
         p.error("--steps, --raw-steps and --repeats must be positive")
-    rows = {"raw (random actions)": [], "train (defaults)": [], "train --bf16": []}
+    rows = {"raw (random actions)": [], "train (defaults)": [], "train --bf16": [],
+            "PPO update alone (bound)": [], "PPO update alone, --bf16 (bound)": []}
     learn_frac = {"train (defaults)": [], "train --bf16": []}
     with tempfile.TemporaryDirectory() as map_dir:
         for _ in range(a.repeats):
             rows["raw (random actions)"].append(raw_sps(a.raw_steps, map_dir))
+            rows["PPO update alone (bound)"].append(update_bound_sps(False, 1 if a.quick else 5))
+            rows["PPO update alone, --bf16 (bound)"].append(update_bound_sps(True, 1 if a.quick else 5))
             for name, extra in (("train (defaults)", ()), ("train --bf16", ("--bf16",))):
                 sps, frac = train(a.steps, map_dir, extra)
                 rows[name].append(sps)

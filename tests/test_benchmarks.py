@@ -23,7 +23,8 @@ def test_hetero_throughput_quick(tmp_path):
                           "--json", str(tmp_path / "t.json")], cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr
     assert f"{os.cpu_count()} cores" in out.stdout
-    for name in ["raw (random actions)", "train (defaults)", "train --bf16"]:
+    for name in ["raw (random actions)", "train (defaults)", "train --bf16", "PPO update alone (bound)",
+                 "PPO update alone, --bf16 (bound)"]:
         m = re.search(re.escape(f"| {name} | ") + r"([\d,]+) \|", out.stdout)
         assert m and float(m.group(1).replace(",", "")) > 0, out.stdout
     import json
