@@ -12,9 +12,9 @@ DOCS = os.path.join(ROOT, "docs")
 PAGES = sorted(p for p in os.listdir(DOCS) if p.endswith(".md"))
 
 
-def test_every_minigrid_script_has_a_page():
-    scripts = {p[len("ppo_"):-3] for p in os.listdir(ROOT) if p.startswith("ppo_") and p.endswith(".py") and "hetero" not in p}
-    assert scripts <= {p[:-3] for p in PAGES}
+def test_every_script_has_a_page():
+    scripts = {p[len("ppo_"):-3] for p in os.listdir(ROOT) if p.startswith("ppo_") and p.endswith(".py")}
+    assert "hetero_centralized" in scripts and scripts <= {p[:-3] for p in PAGES}
 
 
 @pytest.mark.parametrize("page", PAGES)
