@@ -327,3 +327,63 @@ def test_wandb_offline(tmp_path, monkeypatch):
     summary = run_main(ph, TINY + ["--map-dir", str(tmp_path / "maps"), "--run-name", "w", "--track"])
     assert summary["global_step"] == 32
     assert list((tmp_path / "runs" / "w" / "wandb").glob("offline-run-*"))
+
+
+def walking_distance(m, start, goal, skilled, step=8.0, radius=15.0):
+    """Shortest walking route (map units) on an 8-unit grid of the map's floor; a crouched
+    step costs 2 (half speed), the low section and the door are the skilled agent's only.
+    A grid point must be `radius` from any blocking wall (the player is 32 units wide)."""
+    import heapq
+    xs, ys = np.arange(160.0, 1120.0, step) + step / 2, np.arange(-704.0, 128.0, step) + step / 2
+    px, py = np.meshgrid(xs, ys, indexing="ij")
+    ends = [m.ends(i) for i in range(len(m.lines))]
+    cost = np.full(px.shape, np.inf)
+    for s, sector in enumerate(m.sectors):
+        inside = np.zeros(px.shape, bool)
+        for i, line in enumerate(m.lines):
+            sides = [int(line[k]) for k in ("sidefront", "sideback") if k in line]
+            if [int(m.sides[d]["sector"]) for d in sides].count(s) != 1:
+                continue  # not on this sector's boundary
+            (x1, y1), (x2, y2) = ends[i]
+            crosses = ((y1 > py) != (y2 > py)) & (px < x1 + (py - y1) * (x2 - x1) / (y2 - y1 + 1e-12))
+            inside ^= crosses
+        room = float(sector["heightceiling"]) - float(sector["heightfloor"])
+        c = 1.0 if room >= 56 else (2.0 if room >= 28 else 1.0)  # standing, crouched, or the door (opened)
+        if room < 56 and not skilled:
+            c = np.inf
+        cost[inside] = c
+    for i, line in enumerate(m.lines):  # keep the player's radius off the blocking walls
+        if "sideback" in line:
+            continue
+        (x1, y1), (x2, y2) = ends[i]
+        d = np.array([x2 - x1, y2 - y1])
+        t = np.clip(((px - x1) * d[0] + (py - y1) * d[1]) / (d @ d), 0, 1)
+        cost[np.hypot(px - (x1 + t * d[0]), py - (y1 + t * d[1])) < radius] = np.inf
+    node = lambda x, y: (int((x - 160) // step), int((y + 704) // step))  # noqa: E731
+    src, dst = node(*start), node(*goal)
+    best, heap = {src: 0.0}, [(0.0, src)]
+    while heap:
+        dist, (i, j) = heapq.heappop(heap)
+        if (i, j) == dst:
+            return dist
+        if dist > best[(i, j)]:
+            continue
+        for di in (-1, 0, 1):
+            for dj in (-1, 0, 1):
+                a, b = i + di, j + dj
+                if (di or dj) and 0 <= a < px.shape[0] and 0 <= b < px.shape[1] and np.isfinite(cost[a, b]):
+                    nd = dist + step * np.hypot(di, dj) * max(cost[a, b], cost[i, j])
+                    if nd < best.get((a, b), np.inf):
+                        best[(a, b)] = nd
+                        heapq.heappush(heap, (nd, (a, b)))
+    return np.inf
+
+
+@pytest.mark.parametrize("setup", [1, 2, 3])
+def test_the_shortcut_is_shorter_for_the_skilled_agent_only(setup, tmp_path):
+    stock = ph.UdmfMap(dict(ph.read_wad(ph.STOCK_WAD))["TEXTMAP"].decode())
+    m = ph.build_map(str(tmp_path / "m.wad"), setup, "very-sparse")
+    start = (544.0, -672.0)  # the very sparse spawn
+    normal = walking_distance(stock, start, ph.GOAL_XY, skilled=False)
+    assert np.isfinite(normal) and walking_distance(m, start, ph.GOAL_XY, skilled=False) == normal
+    assert walking_distance(m, start, ph.GOAL_XY, skilled=True) < 0.85 * normal  # crouching counted at half speed
