@@ -105,6 +105,8 @@ class Args:
     """seconds between two progress lines"""
     map_interval: int = 10
     """updates between two passes that add to the value-difference map"""
+    capture_video: bool = False
+    """if toggled, game 0 of each agent is recorded with gymnasium's RecordVideo into runs/{run_name}/videos/{agent}"""
     save_images: bool = True
     """if toggled, the visitation, value-difference and advantage maps are also saved as PNG"""
 
@@ -395,10 +397,12 @@ class MyWayHome(gym.Env):
     special (this step cannot be reproduced by the non-skilled agent: Setups 1, 2 inside the low
     section; Setup 3 the door started to open)."""
 
-    metadata = {"render_modes": []}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 35 / 4}
 
-    def __init__(self, wad, setup, skilled, frame_skip=4, size=42):
+    def __init__(self, wad, setup, skilled, frame_skip=4, size=42, render_mode=None):
         self.setup, self.skilled, self.frame_skip, self.size = setup, skilled, frame_skip, size
+        self.render_mode, self.screen = render_mode, None
+        self.metadata = {**self.metadata, "render_fps": 35 / frame_skip}  # the game runs 35 tics/s
         self.actions = ACTIONS + ([SPECIAL[setup]] if skilled else [])
         self.action_space = gym.spaces.Discrete(len(self.actions))
         self.observation_space = gym.spaces.Box(0.0, 1.0, (size, size), np.float32)
@@ -427,6 +431,8 @@ class MyWayHome(gym.Env):
 
     def _read(self):
         state = self.game.get_state()
+        if self.render_mode == "rgb_array":
+            self.screen = state.screen_buffer
         frame = state.screen_buffer[np.ix_(self.rows, self.cols)].astype(np.float32) / 255.0
         x, y = state.game_variables[:2]
         door = state.sectors[len(state.sectors) - 2].ceiling_height if state.sectors else 0.0
@@ -453,21 +459,30 @@ class MyWayHome(gym.Env):
         special = shortcut if self.setup != 3 else (door > door_before and door_before <= 0.0)
         return frame, float(reward), terminated, False, {"x": x, "y": y, "shortcut": shortcut, "special": bool(special)}
 
+    def render(self):
+        """The full 160x120 view (what the agent sees before the resize), as RGB."""
+        return None if self.screen is None else np.repeat(self.screen[..., None], 3, axis=-1)
+
     def close(self):
         self.game.close()
 
 
-def make_env(wad, setup, skilled, max_steps, frame_skip):
+def make_env(wad, setup, skilled, max_steps, frame_skip, video_dir=None):
     def thunk():
-        env = MyWayHome(wad, setup, skilled, frame_skip)
+        env = MyWayHome(wad, setup, skilled, frame_skip, render_mode="rgb_array" if video_dir else None)
+        if video_dir:
+            agent = AGENTS[0 if skilled else 1]
+            env = gym.wrappers.RecordVideo(env, os.path.join(video_dir, agent), name_prefix=agent, disable_logger=True)
         env = gym.wrappers.TimeLimit(env, max_episode_steps=max_steps)
         return gym.wrappers.FrameStackObservation(env, 4)
     return thunk
 
 
-def make_agent_envs(args, wad, skilled):
-    fns = [make_env(wad, args.setup, skilled, args.max_episode_steps, args.frame_skip)
-           for _ in range(args.num_envs_per_agent)]
+def make_agent_envs(args, wad, skilled, run_dir=None):
+    """An agent's games; with --capture-video its game 0 is recorded into run_dir/videos/{agent}."""
+    video_dir = os.path.join(run_dir, "videos") if args.capture_video and run_dir else None
+    fns = [make_env(wad, args.setup, skilled, args.max_episode_steps, args.frame_skip, video_dir if i == 0 else None)
+           for i in range(args.num_envs_per_agent)]
     return gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
 
 
@@ -532,6 +547,11 @@ def resolve_args(args):
                                   f"this run {getattr(args, name)}; resume with the same setup")
     if not os.path.exists(STOCK_WAD):
         raise ConfigError(f"the vizdoom package has no {STOCK_WAD}; reinstall it: pip install vizdoom")
+    if args.capture_video:
+        try:
+            import moviepy  # noqa: F401  (RecordVideo needs it to write the files)
+        except ImportError:
+            raise ConfigError("--capture-video needs the optional package moviepy: pip install moviepy") from None
     if args.track:
         try:
             import wandb  # noqa: F401
@@ -904,7 +924,7 @@ def train(args):
             json.dump(vars(args), f, indent=2)
     wad = map_path(args)
     N, T = args.num_envs_per_agent, args.num_steps
-    envs = [make_agent_envs(args, wad, skilled=(k == 0)) for k in range(2)]
+    envs = [make_agent_envs(args, wad, skilled=(k == 0), run_dir=run_dir) for k in range(2)]
     n_actions = [N_UNION, N_UNION - 1]
 
     actors = [Actor(n, args.bf16) for n in n_actions]

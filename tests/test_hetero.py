@@ -321,6 +321,30 @@ def test_sigterm_stops_after_the_update_and_writes_a_checkpoint(tmp_path, monkey
     assert (tmp_path / "runs" / "s" / "checkpoint.pt").exists()
 
 
+def test_capture_video_records_game_0_of_each_agent(tmp_path, monkeypatch):
+    pytest.importorskip("moviepy")  # optional: the script says so in one line when it is missing
+    monkeypatch.chdir(tmp_path)
+    run_main(ph, TINY + ["--map-dir", str(tmp_path / "maps"), "--run-name", "v", "--capture-video"])
+    for agent in ("skilled", "non_skilled"):
+        videos = list((tmp_path / "runs" / "v" / "videos" / agent).glob("*.mp4"))
+        assert videos and all(v.stat().st_size > 0 for v in videos), agent
+
+
+def test_capture_video_without_moviepy_is_one_line(capsys, monkeypatch):
+    import builtins
+
+    real_import = builtins.__import__
+
+    def no_moviepy(name, *a, **k):
+        if name == "moviepy":
+            raise ImportError(name)
+        return real_import(name, *a, **k)
+
+    monkeypatch.setattr(builtins, "__import__", no_moviepy)
+    monkeypatch.setattr(ph, "make_envs", ph.make_agent_envs, raising=False)
+    assert_one_line_error(ph, ["--capture-video"], "--capture-video needs the optional package moviepy", capsys, monkeypatch)
+
+
 def test_wandb_offline(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     monkeypatch.setenv("WANDB_MODE", "offline")
