@@ -151,6 +151,8 @@ class Args:
     """Adam learning rate of actors, critics and RND predictors"""
     update_epochs: int = 4
     """PPO epochs per rollout"""
+    norm_adv: bool = False
+    """if toggled, advantages are normalised per agent batch (neither the thesis nor its code does)"""
     clip_coef: float = 0.2
     """the surrogate clipping coefficient"""
     ent_coef: float = 0.01
@@ -1216,7 +1218,8 @@ def ppo_update(actor, actor_opt, critic, critic_opt, b, args, agent_id):
     act = torch.as_tensor(b["act"]).reshape(-1)
     old_logp = torch.as_tensor(b["logp"]).reshape(-1)
     adv = torch.as_tensor(b["adv"]).reshape(-1)
-    adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    if args.norm_adv:  # why off: in a batch without a success it would blow beta * A_int up to unit scale
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
     ret_ext, ret_int = torch.as_tensor(b["ret_ext"]).reshape(-1), torch.as_tensor(b["ret_int"]).reshape(-1)
     name = AGENTS[agent_id]
     for _ in range(args.update_epochs):
