@@ -8,7 +8,7 @@ skilled agent has one more action than the non-skilled one: crouch + forward (Se
 low corridor) or USE (Setup 3: a door). Both use the same buttons; only the action tables differ.
 
 Advantages (Eq. 3.2), one GAE per stream, gamma 0.99 for both, lambda 0.95
-    A = A_ext + beta * A_int,   beta = 1/3
+    A = A_ext + beta * A_int,   beta = 1/3      (used as it is; ``--norm-adv`` normalises it)
 Critic (``--critic``)
     independent : one critic per agent, V_ext(s) and V_int(s)
     centralized : one critic for both agents with Q(s, a) over the union of actions, and
