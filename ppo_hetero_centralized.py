@@ -149,6 +149,8 @@ class Args:
     """rollout length per env"""
     learning_rate: float = 1e-4
     """Adam learning rate of actors, critics and RND predictors"""
+    adam_eps: float = 1e-8
+    """Adam's epsilon (torch's default, as the thesis's code); the actors' gradients here are ~1e-5"""
     update_epochs: int = 4
     """PPO epochs per rollout"""
     norm_adv: bool = False
@@ -520,7 +522,7 @@ def resolve_args(args):
     if args.num_envs_per_agent is None:
         args.num_envs_per_agent = 3 if args.setup == 3 else 1
     for name in ("num_envs_per_agent", "num_steps", "update_epochs", "max_episode_steps", "frame_skip",
-                 "total_episodes", "learning_rate", "progress_interval", "checkpoint_interval", "rnd_features",
+                 "total_episodes", "learning_rate", "adam_eps", "progress_interval", "checkpoint_interval", "rnd_features",
                  "map_interval"):
         if getattr(args, name) <= 0:
             raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
@@ -930,12 +932,12 @@ def train(args):
     n_actions = [N_UNION, N_UNION - 1]
 
     actors = [Actor(n, args.bf16) for n in n_actions]
-    actor_opts = [torch.optim.Adam(a.parameters(), lr=args.learning_rate, eps=1e-5) for a in actors]
+    actor_opts = [torch.optim.Adam(a.parameters(), lr=args.learning_rate, eps=args.adam_eps) for a in actors]
     if args.critic == "independent":
         critics = [Critic("independent", args.bf16), Critic("independent", args.bf16)]
     else:
         critics = [Critic(args.critic, args.bf16)] * 2
-    critic_opts = [torch.optim.Adam(c.parameters(), lr=args.learning_rate, eps=1e-5) for c in critics]
+    critic_opts = [torch.optim.Adam(c.parameters(), lr=args.learning_rate, eps=args.adam_eps) for c in critics]
     if critics[0] is critics[1]:
         critic_opts[1] = critic_opts[0]
     counts = CountCuriosity(args.curiosity, args.tree_filter, N) if args.curiosity != "none" and args.curiosity_type == "counts" else None

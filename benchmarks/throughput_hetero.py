@@ -61,7 +61,7 @@ def update_bound_sps(bf16, repeats=5):
     torch.set_num_threads(args.torch_threads)
     T, N = args.num_steps, args.num_envs_per_agent
     critic = ph.Critic(args.critic, bf16)
-    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.learning_rate, eps=1e-5)
+    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.learning_rate, eps=args.adam_eps)
     agents = []
     for k, n in enumerate((ph.N_UNION, ph.N_UNION - 1)):
         actor = ph.Actor(n, bf16)
@@ -70,7 +70,7 @@ def update_bound_sps(bf16, repeats=5):
              "logp": np.full((T, N), -np.log(n), np.float32), "adv": np.random.randn(T, N).astype(np.float32),
              "ret_ext": np.random.rand(T, N).astype(np.float32), "ret_int": np.random.rand(T, N).astype(np.float32),
              "lstm0": critic.initial_state(N)}
-        agents.append((actor, torch.optim.Adam(actor.parameters(), lr=args.learning_rate, eps=1e-5), b))
+        agents.append((actor, torch.optim.Adam(actor.parameters(), lr=args.learning_rate, eps=args.adam_eps), b))
     times = []
     for _ in range(repeats + 1):  # the first one warms up
         start = time.perf_counter()

@@ -306,6 +306,7 @@ def test_checkpoint_resume_and_a_refused_resume(tmp_path, monkeypatch):
     # the skilled view counts both agents' steps; the non-skilled one its own (the skilled
     # agent's are held back by the tree filter until its episodes end)
     assert ckpt["update"] == 2 and ckpt["global_step"] == 32
+    assert {o["param_groups"][0]["eps"] for o in ckpt["actor_optimizers"] + ckpt["critic_optimizers"]} == {1e-8}
     assert ckpt["counts"][0].sum() == 64 and ckpt["counts"][1].sum() == 32
     # a run killed after its checkpoint had logged one more update; the resumed run redoes it
     metrics = tmp_path / "runs" / "r" / "metrics.jsonl"
