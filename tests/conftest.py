@@ -29,3 +29,17 @@ def assert_one_line_error(module, argv, message, capsys, monkeypatch):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0], err
     assert not built
+
+
+def hide_module(monkeypatch, module_name):
+    """Make `import module_name` fail, as if the optional package were not installed."""
+    import builtins
+
+    real_import = builtins.__import__
+
+    def fake_import(name, *a, **k):
+        if name == module_name:
+            raise ImportError(name)
+        return real_import(name, *a, **k)
+
+    monkeypatch.setattr(builtins, "__import__", fake_import)

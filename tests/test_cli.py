@@ -11,7 +11,7 @@ import torch
 
 import ppo_counts as pc
 import conftest
-from conftest import ROOT, read_jsonl
+from conftest import ROOT, hide_module, read_jsonl
 
 SMALL = ["--env", "MiniGrid-Empty-5x5-v0", "--num-envs", "4", "--num-steps", "32", "--minibatch-size", "64",
          "--total-timesteps", "512", "--progress-interval", "1000"]
@@ -40,16 +40,7 @@ def test_bad_input_is_one_line_before_any_work(argv, message, capsys, monkeypatc
 
 
 def test_missing_optional_package_for_video(capsys, monkeypatch):
-    import builtins
-
-    real_import = builtins.__import__
-
-    def no_moviepy(name, *a, **k):
-        if name == "moviepy":
-            raise ImportError(name)
-        return real_import(name, *a, **k)
-
-    monkeypatch.setattr(builtins, "__import__", no_moviepy)
+    hide_module(monkeypatch, "moviepy")
     assert run_main(["--capture-video"]) == 2
     assert "moviepy" in capsys.readouterr().err
 

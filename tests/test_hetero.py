@@ -7,7 +7,7 @@ import pytest
 import torch
 import vizdoom
 
-from conftest import assert_one_line_error, run_main
+from conftest import assert_one_line_error, hide_module, run_main
 import ppo_hetero_centralized as ph
 
 FORWARD, USE_OR_CROUCH = 0, 4
@@ -352,16 +352,7 @@ def test_capture_video_records_game_0_of_each_agent(tmp_path, monkeypatch):
 
 
 def test_capture_video_without_moviepy_is_one_line(capsys, monkeypatch):
-    import builtins
-
-    real_import = builtins.__import__
-
-    def no_moviepy(name, *a, **k):
-        if name == "moviepy":
-            raise ImportError(name)
-        return real_import(name, *a, **k)
-
-    monkeypatch.setattr(builtins, "__import__", no_moviepy)
+    hide_module(monkeypatch, "moviepy")
     monkeypatch.setattr(ph, "make_envs", ph.make_agent_envs, raising=False)
     assert_one_line_error(ph, ["--capture-video"], "--capture-video needs the optional package moviepy", capsys, monkeypatch)
 
