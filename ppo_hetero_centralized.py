@@ -832,8 +832,7 @@ class AgentTracker:
         self.episodes += 1
         self.success.append(float(success))
         self.opt.append(float(success and through_shortcut))
-        if success:
-            self.steps.append(length)
+        self.steps.append(length if success else None)  # Table 3.3: over the successes among the last 100
         if self.episodes_to_90 is None and len(self.success) == 100 and self.success_rate() >= 0.9:
             self.episodes_to_90 = self.episodes
         if self.episodes_to_80_opt is None and len(self.opt) == 100 and self.opt_rate() >= 0.8:
@@ -853,7 +852,8 @@ class AgentTracker:
         return float(np.mean(self.opt)) if self.opt else float("nan")
 
     def steps_to_goal(self):
-        return float(np.mean(self.steps)) if self.steps else float("nan")
+        lengths = [n for n in self.steps if n is not None]
+        return float(np.mean(lengths)) if lengths else float("nan")
 
 
 class StopFlag:
@@ -917,7 +917,7 @@ def train(args):
     torch.manual_seed(args.seed)
     if args.torch_threads > 0:
         torch.set_num_threads(args.torch_threads)
-    torch.distributions.Distribution.set_default_validate_args(False)  # checks cost ~30% of a small forward
+    torch.distributions.Distribution.set_default_validate_args(False)  # its argument checks run on every 3-state rollout forward
     if args.resume:
         run_dir = os.path.dirname(args.resume)
     else:

@@ -423,3 +423,67 @@ def test_the_shortcut_is_shorter_for_the_skilled_agent_only(setup, tmp_path):
     normal = walking_distance(stock, start, ph.GOAL_XY, skilled=False)
     assert np.isfinite(normal) and walking_distance(m, start, ph.GOAL_XY, skilled=False) == normal
     assert walking_distance(m, start, ph.GOAL_XY, skilled=True) < 0.85 * normal  # crouching counted at half speed
+
+
+def test_agent_tracker_table_3_3_metrics():
+    tr = ph.AgentTracker()
+    tr.add(True, False, 300)
+    tr.add(False, False, 2600)  # a timeout: no steps to the goal
+    tr.add(True, True, 100)
+    assert tr.success_rate() == pytest.approx(2 / 3) and tr.opt_rate() == pytest.approx(1 / 3)
+    assert tr.steps_to_goal() == 200.0
+    for _ in range(97):
+        tr.add(True, True, 50)
+    assert tr.episodes == 100 and tr.episodes_to_90 == 100 and tr.episodes_to_80_opt == 100
+    for _ in range(3):
+        tr.add(True, True, 50)  # the first three episodes leave the window
+    assert tr.steps_to_goal() == 50.0 and tr.success_rate() == 1.0 and tr.episodes_to_90 == 100
+
+
+def test_intrinsic_return_norm_by_hand():
+    norm = ph.IntrinsicReturnNorm(num_envs=1, gamma=0.5)
+    out = norm(np.array([[1.0], [1.0]]))
+    # G = 1, 1.5; running stats start from mean 0, var 1 with weight 1e-4
+    returns = np.array([1.0, 1.5])
+    mean = returns.mean() * 2 / (2 + 1e-4)
+    var = (1e-4 * 1.0 + 2 * returns.var() + returns.mean() ** 2 * 1e-4 * 2 / (2 + 1e-4)) / (2 + 1e-4)
+    assert norm.rms.mean == pytest.approx(mean) and out[:, 0] == pytest.approx(1.0 / np.sqrt(var + 1e-8))
+    norm(np.array([[2.0]]))
+    assert norm.G[0] == pytest.approx(0.5 * 1.5 + 2.0)  # the return runs on across rollouts
+
+
+def test_rnd_input_standardised_clipped_shared_and_bonus_is_feature_mse():
+    torch.manual_seed(0)
+    shared = ph.RNDCuriosity("centralized", 8, 1e-4)
+    own = ph.RNDCuriosity("independent", 8, 1e-4)
+    frames = np.random.default_rng(0).random((20, 1, 42, 42))
+    shared.observe(0, frames)
+    own.observe(0, frames)
+    assert shared.norms[0] is shared.norms[shared.index(1)] and own.index(1) == 1
+    norm = own.norms[0]
+    x = own._input(0, frames[:2]).numpy()
+    assert x == pytest.approx(np.clip((frames[:2] - norm.mean) / np.sqrt(norm.var + 1e-8), -5, 5), abs=1e-5)
+    assert np.abs(own._input(0, frames[:2] + 100.0).numpy()).max() == pytest.approx(5.0)  # Eq. 3.7 clip
+    assert own._input(1, frames[:2]).numpy() == pytest.approx(frames[:2], abs=1e-6)  # agent 1's own, unseen stats
+    m = own.models[0]
+    with torch.no_grad():
+        expected = ((m.predictor(torch.as_tensor(x)) - m.target(torch.as_tensor(x))) ** 2).mean(-1).numpy()
+    assert own.bonus(0, frames[:2]) == pytest.approx(expected, rel=1e-5)
+    before = own.bonus(0, frames).mean()
+    for _ in range(20):
+        own.update(0, frames, 1.0)
+    assert own.bonus(0, frames).mean() < before  # the predictor learns the seen frames
+
+
+def test_episode_budget_curiosity_off_truncation_and_pictures(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    argv = ["--num-steps", "8", "--num-envs-per-agent", "2", "--max-episode-steps", "4", "--total-episodes", "6",
+            "--curiosity-off-after-episodes", "5", "--map-interval", "1", "--spawn", "sparse", "--frame-skip", "2",
+            "--progress-interval", "1000", "--map-dir", str(tmp_path / "maps"), "--run-name", "e"]
+    summary = run_main(ph, argv)
+    # every game is truncated after 4 steps: 4 episodes per agent and update, and the run stops once both have 6
+    assert summary["updates"] == 2 and summary["skilled"]["episodes"] == summary["non_skilled"]["episodes"] == 8
+    rows = [json.loads(line) for line in (tmp_path / "runs" / "e" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["skilled/beta"] for r in rows] == [pytest.approx(1 / 3), 0.0]  # 4 episodes, then 8 >= 5
+    assert (tmp_path / "runs" / "e" / "value_diff.png").exists()
+    assert np.isfinite(np.load(tmp_path / "runs" / "e" / "value_diff.npy")).sum() > 0
