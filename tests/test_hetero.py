@@ -487,3 +487,115 @@ def test_episode_budget_curiosity_off_truncation_and_pictures(tmp_path, monkeypa
     assert [r["skilled/beta"] for r in rows] == [pytest.approx(1 / 3), 0.0]  # 4 episodes, then 8 >= 5
     assert (tmp_path / "runs" / "e" / "value_diff.png").exists()
     assert np.isfinite(np.load(tmp_path / "runs" / "e" / "value_diff.npy")).sum() > 0
+
+
+def test_gae_lambda_by_hand():
+    # three steps, no ends: delta_t = r_t + gamma V(s_t+1) - V(s_t); A_t = delta_t + gamma lambda A_t+1
+    r = np.array([[0.0], [0.0], [1.0]], np.float32)
+    v = np.array([[0.2], [0.4], [0.6]], np.float32)
+    nv = np.array([[0.4], [0.6], [0.8]], np.float32)
+    zero = np.zeros_like(r)
+    adv = ph.gae(r, v, nv, zero, zero, 0.9, 0.5)
+    d = [0.9 * 0.4 - 0.2, 0.9 * 0.6 - 0.4, 1.0 + 0.9 * 0.8 - 0.6]
+    a2 = d[2]
+    a1 = d[1] + 0.45 * a2
+    a0 = d[0] + 0.45 * a1
+    assert adv[:, 0] == pytest.approx([a0, a1, a2], abs=1e-6)
+
+
+def _update_batch(actor, T=4, N=2, ratio=1.0, adv=None, seed=0, n_actions=5):
+    """A hand-made rollout whose old log-probs make the first epoch's ratio exactly `ratio`."""
+    torch.manual_seed(seed)
+    with torch.no_grad():
+        obs = torch.rand(T, N, 4, 42, 42)
+        act = torch.randint(0, n_actions, (T, N))
+        logp = torch.distributions.Categorical(logits=actor(obs.reshape(T * N, 4, 42, 42))).log_prob(act.reshape(-1))
+    if adv is None:
+        adv = np.array([[0.5, -0.3], [0.0, 0.1], [-0.2, 0.0], [1.0, 0.2]], np.float32)
+    return {"obs": obs.numpy(), "act": act.numpy(), "logp": (logp.reshape(T, N) - np.log(ratio)).numpy(),
+            "adv": adv, "ret_ext": np.full((T, N), 0.7, np.float32), "ret_int": np.full((T, N), -0.4, np.float32)}
+
+
+@pytest.mark.parametrize("clip_coef", [0.2, 0.6])
+def test_ppo_clip_coef_by_hand(clip_coef):
+    # ratio 1.5 for every sample: with clip 0.2 the surrogate takes 1.2 A where A > 0 and 1.5 A where
+    # A < 0 (the pessimistic bound); with clip 0.6 the ratio is inside the interval, so 1.5 A throughout
+    actor, critic = ph.Actor(5), ph.Critic("centralized")
+    b = _update_batch(actor, ratio=1.5)
+    args = ph.resolve_args(ph.Args(update_epochs=1, clip_coef=clip_coef))
+    logs = ph.ppo_update(actor, torch.optim.Adam(actor.parameters()), critic, torch.optim.Adam(critic.parameters()),
+                         b, args, 0)
+    a = b["adv"].reshape(-1)
+    if clip_coef == 0.2:
+        expected = np.mean(np.where(a > 0, -1.2 * a, -1.5 * a))
+    else:
+        expected = np.mean(-1.5 * a)
+    assert logs["skilled/policy_loss"] == pytest.approx(expected, abs=1e-5)
+
+
+@pytest.mark.parametrize("ent_coef", [0.0, 0.5])
+def test_ppo_ent_coef_is_the_only_actor_signal_when_advantages_are_zero(ent_coef):
+    actor, critic = ph.Actor(4), ph.Critic("centralized")
+    b = _update_batch(actor, adv=np.zeros((4, 2), np.float32), n_actions=4)
+    before = [p.detach().clone() for p in actor.parameters()]
+    args = ph.resolve_args(ph.Args(update_epochs=2, ent_coef=ent_coef, learning_rate=1e-3))
+    logs = ph.ppo_update(actor, torch.optim.Adam(actor.parameters(), lr=1e-3), critic,
+                         torch.optim.Adam(critic.parameters()), b, args, 1)
+    moved = any(not torch.equal(p0, p) for p0, p in zip(before, actor.parameters()))
+    assert moved == (ent_coef > 0)
+    obs = torch.as_tensor(b["obs"]).reshape(8, 4, 42, 42)
+    with torch.no_grad():
+        after = torch.distributions.Categorical(logits=actor(obs)).entropy().mean().item()
+    if ent_coef > 0:  # gradient ascent on the entropy
+        assert after > logs["non_skilled/entropy"]
+
+
+class _RecordingSGD(torch.optim.SGD):
+    """SGD that keeps the total gradient norm seen at each step (after any clipping)."""
+
+    def __init__(self, params, **kw):
+        super().__init__(params, **kw)
+        self.norms = []
+
+    def step(self, closure=None):
+        grads = [p.grad for g in self.param_groups for p in g["params"] if p.grad is not None]
+        self.norms.append(torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads])).item())
+        return super().step(closure)
+
+
+def test_ppo_max_grad_norm_clips_actor_and_critic():
+    actor, critic = ph.Actor(5), ph.Critic("centralized")
+    b = _update_batch(actor, adv=np.full((4, 2), 50.0, np.float32))
+    b["ret_ext"][:] = 100.0
+    norms = {}
+    for limit in (1e6, 0.05):
+        a_opt, c_opt = _RecordingSGD(actor.parameters(), lr=0.0), _RecordingSGD(critic.parameters(), lr=0.0)
+        ph.ppo_update(actor, a_opt, critic, c_opt, b, ph.resolve_args(ph.Args(update_epochs=1, max_grad_norm=limit)), 0)
+        norms[limit] = (a_opt.norms[0], c_opt.norms[0])
+    assert min(norms[1e6]) > 0.05  # unclipped, both are larger than the limit ...
+    assert norms[0.05] == pytest.approx((0.05, 0.05), rel=1e-3)  # ... and clipped to it
+
+
+@pytest.mark.parametrize("kind", ["independent", "centralized"])
+def test_critic_loss_is_on_v_or_on_q_of_the_taken_action(kind):
+    # Eq. 3.4: the centralized critic regresses Q(s_t, a_t) on the return; the independent one V(s_t)
+    actor, critic = ph.Actor(5), ph.Critic(kind)
+    b = _update_batch(actor)
+    obs, act = torch.as_tensor(b["obs"]).reshape(8, 4, 42, 42), torch.as_tensor(b["act"]).reshape(-1)
+    with torch.no_grad():
+        e, i, _ = critic(obs)
+    col = torch.zeros_like(act) if kind == "independent" else act
+    pe, pi = e.gather(1, col[:, None])[:, 0], i.gather(1, col[:, None])[:, 0]
+    expected = 0.5 * (((pe - 0.7) ** 2).mean() + ((pi + 0.4) ** 2).mean()).item()
+    logs = ph.ppo_update(actor, torch.optim.Adam(actor.parameters()), critic, torch.optim.Adam(critic.parameters()),
+                         b, ph.resolve_args(ph.Args(update_epochs=1)), 0)
+    assert logs["skilled/value_loss"] == pytest.approx(expected, rel=1e-5)
+
+
+@pytest.mark.parametrize("features", [16, 512])
+def test_rnd_features_sets_the_embedding_size(features):
+    rnd = ph.RNDCuriosity("independent", features, 1e-4)
+    for model in rnd.models:
+        assert model.target(torch.rand(3, 1, 42, 42)).shape == (3, features)
+        assert model.predictor(torch.rand(3, 1, 42, 42)).shape == (3, features)
+    assert rnd.bonus(0, np.random.rand(3, 1, 42, 42).astype(np.float32)).shape == (3,)
