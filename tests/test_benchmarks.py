@@ -4,6 +4,8 @@ import re
 import subprocess
 import sys
 
+import pytest
+
 from conftest import ROOT
 
 
@@ -28,5 +30,11 @@ def test_hetero_throughput_quick(tmp_path):
         m = re.search(re.escape(f"| {name} | ") + r"([\d,]+) \|", out.stdout)
         assert m and float(m.group(1).replace(",", "")) > 0, out.stdout
     import json
-    fractions = json.loads((tmp_path / "t.json").read_text())["learn_fraction"]
-    assert all(0 < f[0] < 1 for f in fractions.values())
+    saved = json.loads((tmp_path / "t.json").read_text())
+    assert all(0 < f[0] < 1 for f in saved["learn_fraction"].values())
+    cost = saved["cost"]
+    # the bound is the one-line formula over the measured parts, and the update's work is ~100 MFLOP per step
+    assert cost["bound_sps"] == pytest.approx(
+        1 / (cost["env_cpu_s_per_step"] / cost["cores"] + cost["flops_per_step"] / cost["matmul_peak_flops"]))
+    assert 5e7 < cost["flops_per_step"] < 2e8 and cost["env_cpu_s_per_step"] > 0
+    assert re.search(r"bound from the cost of an agent step: [\d,]+ agent steps/s", out.stdout), out.stdout
