@@ -253,23 +253,28 @@ def test_bf16_trunk_is_close_to_float32_and_keeps_float32_weights():
     assert all(p.dtype == torch.float32 and p.grad is not None and p.grad.dtype == torch.float32 for p in fast.parameters())
 
 
-@pytest.mark.parametrize("norm_adv", [False, True])
-def test_ppo_update_uses_the_advantages_as_they_are_unless_norm_adv(norm_adv):
-    torch.manual_seed(0)
-    T, N = 4, 2
-    args = ph.resolve_args(ph.Args(update_epochs=1, norm_adv=norm_adv))
-    actor, critic = ph.Actor(5), ph.Critic("centralized")
+def _update_batch(actor, T=4, N=2, ratio=1.0, adv=None, seed=0, n_actions=5):
+    """A hand-made rollout whose old log-probs make the first epoch's ratio exactly `ratio`."""
+    torch.manual_seed(seed)
     with torch.no_grad():
         obs = torch.rand(T, N, 4, 42, 42)
-        act = torch.randint(0, 5, (T, N))
+        act = torch.randint(0, n_actions, (T, N))
         logp = torch.distributions.Categorical(logits=actor(obs.reshape(T * N, 4, 42, 42))).log_prob(act.reshape(-1))
-    adv = np.array([[0.5, 0.0], [0.0, 0.1], [0.0, 0.0], [1.0, 0.2]], np.float32)
-    b = {"obs": obs.numpy(), "act": act.numpy(), "logp": logp.reshape(T, N).numpy(), "adv": adv,
-         "ret_ext": np.zeros((T, N), np.float32), "ret_int": np.zeros((T, N), np.float32)}
+    if adv is None:
+        adv = np.array([[0.5, -0.3], [0.0, 0.1], [-0.2, 0.0], [1.0, 0.2]], np.float32)
+    return {"obs": obs.numpy(), "act": act.numpy(), "logp": (logp.reshape(T, N) - np.log(ratio)).numpy(),
+            "adv": adv, "ret_ext": np.full((T, N), 0.7, np.float32), "ret_int": np.full((T, N), -0.4, np.float32)}
+
+
+@pytest.mark.parametrize("norm_adv", [False, True])
+def test_ppo_update_uses_the_advantages_as_they_are_unless_norm_adv(norm_adv):
+    args = ph.resolve_args(ph.Args(update_epochs=1, norm_adv=norm_adv))
+    actor, critic = ph.Actor(5), ph.Critic("centralized")
+    b = _update_batch(actor, adv=np.array([[0.5, 0.0], [0.0, 0.1], [0.0, 0.0], [1.0, 0.2]], np.float32))
     logs = ph.ppo_update(actor, torch.optim.Adam(actor.parameters()), critic, torch.optim.Adam(critic.parameters()),
                          b, args, 0)
     # first epoch: ratio 1, so the surrogate is -mean(A): 0 once normalised
-    expected = 0.0 if norm_adv else -adv.mean()
+    expected = 0.0 if norm_adv else -b["adv"].mean()
     assert logs["skilled/policy_loss"] == pytest.approx(expected, abs=1e-5)
 
 
@@ -501,19 +506,6 @@ def test_gae_lambda_by_hand():
     a1 = d[1] + 0.45 * a2
     a0 = d[0] + 0.45 * a1
     assert adv[:, 0] == pytest.approx([a0, a1, a2], abs=1e-6)
-
-
-def _update_batch(actor, T=4, N=2, ratio=1.0, adv=None, seed=0, n_actions=5):
-    """A hand-made rollout whose old log-probs make the first epoch's ratio exactly `ratio`."""
-    torch.manual_seed(seed)
-    with torch.no_grad():
-        obs = torch.rand(T, N, 4, 42, 42)
-        act = torch.randint(0, n_actions, (T, N))
-        logp = torch.distributions.Categorical(logits=actor(obs.reshape(T * N, 4, 42, 42))).log_prob(act.reshape(-1))
-    if adv is None:
-        adv = np.array([[0.5, -0.3], [0.0, 0.1], [-0.2, 0.0], [1.0, 0.2]], np.float32)
-    return {"obs": obs.numpy(), "act": act.numpy(), "logp": (logp.reshape(T, N) - np.log(ratio)).numpy(),
-            "adv": adv, "ret_ext": np.full((T, N), 0.7, np.float32), "ret_int": np.full((T, N), -0.4, np.float32)}
 
 
 @pytest.mark.parametrize("clip_coef", [0.2, 0.6])
