@@ -1,0 +1,204 @@
+"""What ppo_hetero_centralized's training loop feeds its parts, with scripted games in place of
+ViZDoom (tests/scripted.py): the rollout batch, the values GAE gets (V for independent critics,
+Eq. 3.3's sum over a of pi(a|s) Q(s, a) for the centralized and UVFA ones, the UVFA's previous
+action and episode starts), GAE cut at terminals and truncations with truncations bootstrapped
+from V(the real last frame), beta on the intrinsic advantage, and the counts keys (the cell
+before the step and after it, the real last cell at an episode's end).
+
+Each agent plays two games, 2 updates of 6 steps:
+  game 0: cells (0,0) -> (1,0) -> (2,0) -> (3,0), terminal (the goal) after 3 steps
+  game 1: cells (5,5) -> (5,6) -> (5,7) -> (5,8) -> (5,9), truncated after 4 steps
+"""
+import copy
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import ppo_hetero_centralized as ph
+from scripted import ScriptedDoom, decode_frames, doom_episode, frames, gae_by_hand
+
+T, N, U = 6, 2, 2
+GAME0 = [doom_episode([(0, 0), (1, 0), (2, 0), (3, 0)], "terminal")]
+GAME1 = [doom_episode([(5, 5), (5, 6), (5, 7), (5, 8), (5, 9)], "truncated")]
+
+
+def doom_timeline(episodes, steps):
+    """Per step: (state of s_t, state of s_{t+1}, cell before, cell after, terminal, truncated);
+    a state as ScriptedDoom numbers it, 10 * (episode number) % 50 + step in the episode."""
+    out, n, t = [], 0, 0
+    while len(out) < steps:
+        ep = episodes[n % len(episodes)]
+        last = t + 1 == len(ep["cells"]) - 1
+        base = 10 * n % 50
+        out.append((base + t, base + t + 1, ep["cells"][t], ep["cells"][t + 1],
+                    last and ep["end"] == "terminal", last and ep["end"] == "truncated"))
+        t += 1
+        if last:
+            n, t = n + 1, 0
+    return out
+
+
+class Run:
+    def __init__(self, monkeypatch, tmp_path, **kw):
+        monkeypatch.chdir(tmp_path)
+        self.envs = {}
+
+        def make_agent_envs(args, wad, skilled, run_dir=None):
+            k = 0 if skilled else 1
+            n_actions = ph.N_UNION if skilled else ph.N_UNION - 1
+            fns = [lambda i=i: ScriptedDoom([GAME0, GAME1][i], 10 * k + i + 1, n_actions) for i in range(N)]
+            envs = gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+            self.envs.setdefault(k, envs)
+            return envs
+
+        monkeypatch.setattr(ph, "make_agent_envs", make_agent_envs)
+        monkeypatch.setattr(ph, "map_path", lambda args: str(tmp_path / "no.wad"))
+        self.batches = []  # per update, per agent: the batch and the networks as they collected it
+        real_update = ph.ppo_update
+
+        def update(actor, actor_opt, critic, critic_opt, b, args, agent_id):
+            if agent_id == 0:
+                self.batches.append({})
+            now = self.batches[-1]
+            shared = [rec["critic"] for rec in now.values() if rec["critic_id"] == id(critic)]
+            now[agent_id] = {"b": copy.deepcopy(b), "actor": copy.deepcopy(actor), "critic_id": id(critic),
+                             "critic": shared[0] if shared else copy.deepcopy(critic)}  # before any update
+            return real_update(actor, actor_opt, critic, critic_opt, b, args, agent_id)
+
+        monkeypatch.setattr(ph, "ppo_update", update)
+        self.keys = []
+        real_step = ph.CountCuriosity.step
+
+        def step(counts, agent, env, key, special=False, done=False):
+            self.keys.append((agent, env, tuple(int(k) for k in key), bool(done)))
+            return real_step(counts, agent, env, key, special, done)
+
+        monkeypatch.setattr(ph.CountCuriosity, "step", step)
+        self.args = ph.resolve_args(ph.Args(num_envs_per_agent=N, num_steps=T, total_timesteps=U * N * T,
+                                            run_name="w", progress_interval=1e6, save_images=False,
+                                            torch_threads=1, **kw))
+        self.summary = ph.train(self.args)
+        self.lines = [doom_timeline(g, U * T + 1) for g in (GAME0, GAME1)]
+
+    def field(self, j, u):
+        """(T, N) of field j of the timelines, in update u (rows u*T ... u*T + T - 1)."""
+        return np.array([[self.lines[i][u * T + t][j] for i in range(N)] for t in range(T)])
+
+    def actions(self, k, u):
+        return np.array([self.envs[k].envs[i].actions[u * T:(u + 1) * T] for i in range(N)]).T
+
+
+def values_by_hand(run, k, u, rec):
+    """(V_ext, V_int) of s_t, of the real last frame of each truncation, and of s_T, computed here:
+    V heads for independent critics, else Eq. 3.3 with the agent's own pi (UVFA: the LSTM run over
+    the episode so far, fed the previous action, cleared at episode starts)."""
+    b, actor, critic = rec["b"], rec["actor"], rec["critic"]
+    tags = 10 * k + np.arange(N) + 1
+    trunc, done = run.field(5, u), run.field(4, u) | run.field(5, u)
+    last_done = done[-1]
+    obs = torch.as_tensor(b["obs"])
+    finals = {(t, i): frames(run.lines[i][u * T + t][1], tags[i]) for t in range(T) for i in range(N) if trunc[t, i]}
+    after = np.stack([frames(run.lines[i][(u + 1) * T][0], tags[i]) for i in range(N)])
+
+    def v(x, q):  # x: frames (B, 4, 42, 42); q: (B, 5) or V (B, 1)
+        if critic.kind == "independent":
+            return q[:, 0]
+        pi = torch.softmax(actor(x), -1)
+        return (pi * q[:, :pi.shape[1]]).sum(-1)  # Eq. 3.3
+
+    with torch.no_grad():
+        if critic.kind != "uvfa":
+            e, i_, _ = critic(obs.reshape(T * N, 4, 42, 42))
+            flat = obs.reshape(T * N, 4, 42, 42)
+            V = [v(flat, e).reshape(T, N).numpy(), v(flat, i_).reshape(T, N).numpy()]
+            Vf = {key: [v(torch.as_tensor(f)[None], q)[0].item()
+                        for q in critic(torch.as_tensor(f)[None])[:2]] for key, f in finals.items()}
+            Va = [v(torch.as_tensor(after), q).numpy() for q in critic(torch.as_tensor(after))[:2]]
+            return V, Vf, Va
+        h0, c0 = b["lstm0"]
+        prev, start = torch.as_tensor(b["prev"]), torch.as_tensor(b["start"])
+        V = [np.zeros((T, N)), np.zeros((T, N))]
+        Vf, Va = {}, [np.zeros(N), np.zeros(N)]
+        for i in range(N):
+            def seq(x, p, s):  # env i's sequence from the rollout's first state
+                qe, qi, _ = critic(x[:, None], p[:, None], k, s[:, None], (h0[:, i:i + 1], c0[:, i:i + 1]))
+                return qe[:, 0], qi[:, 0]
+            qe, qi = seq(obs[:, i], prev[:, i], start[:, i])
+            V[0][:, i], V[1][:, i] = v(obs[:, i], qe).numpy(), v(obs[:, i], qi).numpy()
+            for (t, j), f in finals.items():
+                if j == i:  # the real last frame, after a_t, in the same episode
+                    x = torch.cat([obs[:t + 1, i], torch.as_tensor(f)[None]])
+                    p = torch.cat([prev[:t + 1, i], torch.as_tensor(b["act"][t, i:i + 1])])
+                    s = torch.cat([start[:t + 1, i], torch.zeros(1)])
+                    qe, qi = seq(x, p, s)
+                    Vf[(t, i)] = [v(x[-1:], qe[-1:])[0].item(), v(x[-1:], qi[-1:])[0].item()]
+            x = torch.cat([obs[:, i], torch.as_tensor(after[i:i + 1])])
+            a_last = -1 if last_done[i] else int(b["act"][-1, i])
+            p = torch.cat([prev[:, i], torch.tensor([a_last])])
+            s = torch.cat([start[:, i], torch.tensor([1.0 if last_done[i] else 0.0])])
+            qe, qi = seq(x, p, s)
+            Va[0][i], Va[1][i] = v(x[-1:], qe[-1:])[0].item(), v(x[-1:], qi[-1:])[0].item()
+        return V, Vf, Va
+
+
+@pytest.mark.parametrize("kw", [
+    {"config": "PPO"},                                          # independent critics, no curiosity
+    {"config": "IC_IC"},                                        # independent critics and counts
+    {"config": "CC_IC", "setup": 2},                            # centralized Q critic (Eq. 3.3, 3.4)
+    {"config": "CC_CC_sh_action_filter"},                       # the UVFA critic, Setup 3's default
+], ids=lambda kw: kw["config"])
+def test_the_batch_values_and_advantages_each_agent_learns_from(kw, monkeypatch, tmp_path):
+    run = Run(monkeypatch, tmp_path, **kw)
+    g, lam, beta = run.args.gamma, run.args.gae_lambda, run.args.beta
+    assert len(run.batches) == U
+    for u in range(U):
+        term, trunc = run.field(4, u), run.field(5, u)
+        for k in range(2):
+            rec = run.batches[u][k]
+            b = rec["b"]
+            got = np.array([[decode_frames(b["obs"][t, i]) for i in range(N)] for t in range(T)])
+            assert (got[..., 0] == 10 * k + np.arange(N) + 1).all() and (got[..., 1] == run.field(0, u)).all()
+            assert (b["act"] == run.actions(k, u)).all()
+            assert (b["term"] == term).all() and (b["end"] == (term | trunc)).all()
+            assert (b["r_ext"] == term).all()  # 1 at the goal
+            # the UVFA's inputs: the previous action of the same episode, -1 and a start flag at a start
+            first = np.zeros((T, N), bool)
+            first[0] = [run.lines[i][u * T][2] == [GAME0, GAME1][i][0]["cells"][0] for i in range(N)]
+            first[1:] = (term | trunc)[:-1]
+            prev_act = np.vstack([run.batches[u - 1][k]["b"]["act"][-1:] if u else np.full((1, N), -1), b["act"][:-1]])
+            assert (b["start"] == first).all() and (b["prev"] == np.where(first, -1, prev_act)).all()
+            V, Vf, Va = values_by_hand(run, k, u, rec)
+            adv = []
+            for stream, r in ((0, b["r_ext"]), (1, b["r_int"])):
+                v_final = np.zeros((T, N))
+                for (t, i), pair in Vf.items():
+                    v_final[t, i] = pair[stream]
+                adv.append(gae_by_hand(r, V[stream], term, trunc, v_final, Va[stream], g, lam))
+            assert b["ret_ext"] == pytest.approx(adv[0] + V[0], abs=2e-4)
+            assert b["ret_int"] == pytest.approx(adv[1] + V[1], abs=2e-4)
+            used_beta = 0.0 if run.args.curiosity == "none" else beta
+            assert b["adv"] == pytest.approx(adv[0] + used_beta * adv[1], abs=2e-4)
+    if run.args.critic == "uvfa":  # the second rollout starts from the LSTM state the first one ended in
+        rec = run.batches[0][0]
+        b = rec["b"]
+        _, _, state = rec["critic"](torch.as_tensor(b["obs"]), torch.as_tensor(b["prev"]), 0,
+                                    torch.as_tensor(b["start"]), b["lstm0"])
+        assert torch.allclose(run.batches[1][0]["b"]["lstm0"][0], state[0], atol=1e-5)
+        assert not torch.equal(run.batches[1][0]["b"]["lstm0"][0], torch.zeros_like(state[0]))
+
+
+@pytest.mark.parametrize("curiosity_input", ["state", "state-action"])
+def test_counts_keys_are_the_cells_of_s_and_the_real_next_state(curiosity_input, monkeypatch, tmp_path):
+    run = Run(monkeypatch, tmp_path, config="CC_CC_sh", curiosity_input=curiosity_input)
+    expected = []
+    for u in range(U):
+        acts = [run.actions(k, u) for k in range(2)]
+        for t in range(T):
+            for k in range(2):
+                for i in range(N):
+                    s, s2, before, after, term, trunc = run.lines[i][u * T + t]
+                    key = tuple(before) + (int(acts[k][t, i]),) if curiosity_input == "state-action" else tuple(after) + (0,)
+                    expected.append((k, i, key, bool(term or trunc)))
+    assert run.keys == expected
