@@ -121,12 +121,19 @@ def test_state_values_sum_pi_q_over_each_agents_actions():
     assert ph.state_values(q, non_skilled).item() == pytest.approx(2.5)
 
 
-def test_the_non_skilled_actor_has_no_special_action():
+@pytest.mark.parametrize("setup, special", [(1, [1, 0, 0, 1]), (3, [0, 0, 0, 1])])
+def test_the_non_skilled_agent_has_no_special_action(setup, special, tmp_path):
     assert ph.Actor(ph.N_UNION - 1)(torch.zeros(2, 4, 42, 42)).shape == (2, 4)
     assert ph.Actor(ph.N_UNION)(torch.zeros(2, 4, 42, 42)).shape == (2, 5)
-    assert ph.MyWayHome.__init__.__code__  # action tables below
-    assert ph.ACTIONS[:4] == [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 0]]
-    assert ph.SPECIAL[1] == [1, 0, 0, 1] and ph.SPECIAL[3] == [0, 0, 0, 1]
+    wad = str(tmp_path / "m.wad")
+    ph.build_map(wad, setup, "dense")
+    moves = [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 0]]  # forward, right, left, nothing
+    for skilled, n in ((True, 5), (False, 4)):
+        env = ph.MyWayHome(wad, setup, skilled)
+        try:  # crouch + forward (Setups 1, 2) or USE (Setup 3) is the skilled agent's fifth action only
+            assert env.action_space.n == n and env.actions == moves + ([special] if skilled else [])
+        finally:
+            env.close()
 
 
 def test_cells_and_keys():

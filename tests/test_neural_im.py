@@ -137,8 +137,7 @@ def test_ride_bonus_is_divided_by_sqrt_of_the_episodic_count():
     scale = pride.EpisodicScale(1, "ep")
     factors = [scale([k], [d])[0] for k, d in [(b"x", False), (b"x", False), (b"y", False), (b"x", True), (b"x", False)]]
     assert factors == pytest.approx([1, 1 / math.sqrt(2), 1, 1 / math.sqrt(3), 1])
-    # in the loop the bonus of s' is ||phi(s') - phi(s)|| times this factor (Eq. 4.4)
-    assert (5.0 * np.array(factors)).tolist() == pytest.approx([5, 5 / math.sqrt(2), 5, 5 / math.sqrt(3), 5])
+    # that the loop multiplies the bonus of s' by this factor: tests/test_loop_wiring.py
 
 
 def test_first_scaling_and_no_scaling():
@@ -159,15 +158,30 @@ def test_icm_bonus_is_the_forward_prediction_error():
     assert got.tolist() == pytest.approx([1.0, math.sqrt(5.0)])
 
 
-def test_ride_and_icm_use_the_same_dynamics_model_and_loss():
-    torch.manual_seed(0)
-    a = pride.IntrinsicModule(OBS_SHAPE, 7, args_for(pride))
-    torch.manual_seed(0)
-    b = picm.IntrinsicModule(OBS_SHAPE, 7, args_for(picm))
-    assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
-    obs = torch.randint(0, 10, (16,) + OBS_SHAPE).float()
-    acts = torch.randint(0, 7, (16,))
-    assert a.update(obs, obs.flip(0), acts) == b.update(obs, obs.flip(0), acts)
+@pytest.mark.parametrize("module", [pride, picm])
+def test_forward_and_inverse_losses_by_hand(module):
+    """RIDE's losses (and ICM's, the same under the thesis's equal conditions): the forward model's
+    squared error over features and batch, the inverse model's cross-entropy, weighted 10 and 0.1."""
+    im = tiny_dynamics(module)
+    obs = torch.zeros(2, *OBS_SHAPE)
+    nxt = torch.zeros(2, *OBS_SHAPE)
+    nxt.view(2, -1)[0, :2] = torch.tensor([3.0, 4.0])
+    nxt.view(2, -1)[1, :2] = torch.tensor([1.0, 2.0])
+    acts = torch.tensor([2, 0])
+    # f(phi(s), a) = (1, 1) and (0, 0): errors (2, 3) and (1, 2), squares 4 + 9 + 1 + 4 over 4 entries
+    forward = (4 + 9 + 1 + 4) / 4
+    inv = nn.Linear(4, 3, bias=False)  # g(phi, phi') = (0, phi'_0, phi'_1): logits (0, 3, 4) and (0, 1, 2)
+    with torch.no_grad():
+        inv.weight.copy_(torch.tensor([[0.0, 0, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]))
+    im.dynamics.inverse_model = inv
+    # cross-entropy of a = 2 under (0, 3, 4) and of a = 0 under (0, 1, 2)
+    inverse = (math.log(1 + math.e ** 3 + math.e ** 4) - 4 + math.log(1 + math.e + math.e ** 2)) / 2
+    f_loss, i_loss = im.dynamics.losses(obs, nxt, acts)
+    assert f_loss.item() == pytest.approx(forward) and i_loss.item() == pytest.approx(inverse, rel=1e-5)
+    stats = im.update(obs, nxt, acts)  # the losses as they were before the step
+    assert stats["losses/forward_loss"] == pytest.approx(forward)
+    assert stats["losses/im_loss"] == pytest.approx(10.0 * forward + 0.1 * inverse, rel=1e-5)
+    assert (im.forward_coef, im.inverse_coef) == (10.0, 0.1)
 
 
 @pytest.mark.parametrize("im_network", ["default", "lightweight"])
