@@ -169,7 +169,7 @@ def test_track_with_wandb_offline(tmp_path, monkeypatch):
 
 
 def test_capture_video_records_env_0(tmp_path, monkeypatch):
-    pytest.importorskip("moviepy")  # optional: the script says so in one line when it is missing
+    import moviepy  # noqa: F401  (pinned in requirements.txt: this test must run, not skip)
     monkeypatch.chdir(tmp_path)
     run_main(SMALL + ["--run-name", "v", "--capture-video"])
     videos = list((tmp_path / "runs" / "v" / "videos").glob("*.mp4"))

@@ -355,7 +355,7 @@ def test_sigterm_stops_after_the_update_and_writes_a_checkpoint(tmp_path, monkey
 
 
 def test_capture_video_records_game_0_of_each_agent(tmp_path, monkeypatch):
-    pytest.importorskip("moviepy")  # optional: the script says so in one line when it is missing
+    import moviepy  # noqa: F401  (pinned in requirements.txt: this test must run, not skip)
     monkeypatch.chdir(tmp_path)
     run_main(ph, TINY + ["--map-dir", str(tmp_path / "maps"), "--run-name", "v", "--capture-video"])
     for agent in ("skilled", "non_skilled"):
