@@ -980,6 +980,7 @@ def train(args):
         prev_act.append(np.full(N, -1, np.int64))
     if rnd is not None and args.obs_norm_init_steps > 0:  # Eq. 3.7 statistics from random play
         for k in range(2):
+            envs[k].action_space.seed(args.seed + k)  # so that the same seed gives the same run
             for _ in range(args.obs_norm_init_steps):
                 o, _, term, trunc, info = envs[k].step(envs[k].action_space.sample())
                 rnd.observe(k, o[:, -1:])

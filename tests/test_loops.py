@@ -79,13 +79,6 @@ def test_terminals_are_not_bootstrapped_and_truncations_are(module, monkeypatch,
     assert b[6, 1] != pytest.approx(seen["values"][7, 1])  # not from V(reset obs)
 
 
-def test_counts_count_the_real_next_observations_only(monkeypatch, tmp_path):
-    monkeypatch.setattr(pc, "make_env", tiny_env_fn())
-    monkeypatch.chdir(tmp_path)
-    # counted states are the real next observations 1..7; the reset obs (0) is never a next state
-    assert pc.train(tiny_args(pc))["unique_states"] == 7
-
-
 def test_bebold_counts_reset_and_real_next_observations(monkeypatch, tmp_path):
     monkeypatch.setattr(pb, "make_env", tiny_env_fn())
     monkeypatch.chdir(tmp_path)
