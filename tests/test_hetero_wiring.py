@@ -202,3 +202,21 @@ def test_counts_keys_are_the_cells_of_s_and_the_real_next_state(curiosity_input,
                     key = tuple(before) + (int(acts[k][t, i]),) if curiosity_input == "state-action" else tuple(after) + (0,)
                     expected.append((k, i, key, bool(term or trunc)))
     assert run.keys == expected
+
+
+def test_rnd_curiosity_sees_the_newest_frame_of_the_real_next_state(monkeypatch, tmp_path):
+    seen = {"observe": [], "bonus": [], "update": []}
+    for name in seen:
+        real = getattr(ph.RNDCuriosity, name)
+
+        def spy(self, agent, frames, *rest, _name=name, _real=real):
+            seen[_name].append((agent, [decode_frames(f) for f in frames]))
+            return _real(self, agent, frames, *rest)
+
+        monkeypatch.setattr(ph.RNDCuriosity, name, spy)
+    run = Run(monkeypatch, tmp_path, config="IC_CC", setup=1, curiosity_type="rnd", obs_norm_init_steps=0)
+    for u in range(U):
+        for k in range(2):
+            s2 = [(10 * k + i + 1, run.lines[i][u * T + t][1]) for t in range(T) for i in range(N)]
+            for name in seen:  # the statistics (Eq. 3.7), the bonus and the predictor's update
+                assert seen[name][2 * u + k] == (k, s2), name

@@ -1,12 +1,40 @@
-"""A short learning run: PPO + counts must solve an easy MiniGrid env in a small budget."""
+"""Short learning runs, one per MiniGrid script family, on envs where the method matters: with
+its bonus the script reaches a 100-episode mean return that the same script with --beta 0 does
+not reach in the same budget. MultiRoom with 3 or 4 rooms of size 4 pays only at the goal and
+ends after 20 steps a room, so plain PPO rarely sees a reward.
+
+Measured here (seed 1, one torch thread, the single-process loop, so a run repeats exactly;
+`python ppo_X.py --env ... --total-timesteps ... --seed 1 --env-workers 0 --torch-threads 1`,
+100-episode mean at the end of the budget, with the bonus / with --beta 0):
+  ppo_counts --episodic-scaling ep, MN3S4, 170k frames: 0.53 / 0.01 (0.03 still at 200k)
+  ppo_rnd --episodic-scaling first, MN3S4, 120k frames: 0.60 / 0.00 (0.00 still at 250k)
+  ppo_bebold (defaults), MN4S4, 160k frames: 0.70 / 0.00 (0.00 still at 280k)
+The ViZDoom script has no such test: its agents need hundreds of episodes (hours here).
+"""
+import gymnasium as gym
+import pytest
+
+import ppo_bebold as pb
 import ppo_counts as pc
+import ppo_rnd as prnd
 
 
-def test_learns_empty_8x8(tmp_path, monkeypatch):
+def multiroom(rooms):
+    env_id = f"MiniGrid-MultiRoom-N{rooms}-S4-v0"
+    if env_id not in gym.registry:
+        gym.register(env_id, entry_point="minigrid.envs:MultiRoomEnv",
+                     kwargs={"minNumRooms": rooms, "maxNumRooms": rooms, "maxRoomSize": 4})
+    return env_id
+
+
+@pytest.mark.parametrize("module, rooms, frames, extra", [
+    (pc, 3, 170_000, ["--episodic-scaling", "ep"]),
+    (prnd, 3, 120_000, ["--episodic-scaling", "first"]),
+    (pb, 4, 160_000, []),
+], ids=["counts", "rnd", "bebold"])
+def test_the_bonus_solves_a_sparse_maze_that_plain_ppo_does_not(module, rooms, frames, extra, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    # A random policy gets ~0.1 here (it rarely reaches the goal within 256 steps); a solved
-    # env gives ~0.96. Seed 1 reached 0.85 at ~50k frames on this machine.
-    summary = pc.main(["--env", "MiniGrid-Empty-8x8-v0", "--total-timesteps", "150000", "--seed", "1",
-                       "--optimal-return", "0.85", "--run-name", "learn", "--progress-interval", "1000"])
-    assert summary["frames_to_optimal"] is not None, summary
-    assert summary["final_episodic_return"] >= 0.85
+    summary = module.main(["--env", multiroom(rooms), "--total-timesteps", str(frames), "--seed", "1",
+                           "--env-workers", "0", "--torch-threads", "1", "--run-name", "learn",
+                           "--progress-interval", "1000"] + extra)
+    assert summary["final_episodic_return"] >= 0.3, summary
