@@ -49,6 +49,7 @@ import json
 import math
 import multiprocessing as mp
 import os
+import pickle
 import random
 import signal
 import sys
@@ -818,10 +819,42 @@ class RunLogger:
 
 
 def save_checkpoint(path, state):
-    """Atomic: a crash while writing never leaves a half-written checkpoint behind."""
+    """Atomic: a crash while writing never leaves a half-written checkpoint behind. Numpy arrays
+    are stored as tensors, so the file loads with torch.load(weights_only=True): tensors,
+    numbers, strings, lists and dicts only, no pickled code (a shared checkpoint runs nothing)."""
     tmp = path + ".tmp"
-    torch.save(state, tmp)
+    torch.save(_to_safe(state), tmp)
     os.replace(tmp, path)
+
+
+def load_checkpoint(path):
+    try:
+        return _from_safe(torch.load(path, weights_only=True))
+    except pickle.UnpicklingError:
+        raise ConfigError(f"--resume: {path} holds more than tensors, numbers, strings, lists and dicts "
+                          "(written by an older version of this script?), so it is not loaded") from None
+
+
+def _to_safe(x):
+    if isinstance(x, np.ndarray):
+        return {"__ndarray__": torch.from_numpy(np.ascontiguousarray(x))}
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, dict):
+        return type(x)((k, _to_safe(v)) for k, v in x.items())
+    if isinstance(x, (list, tuple)):
+        return type(x)(_to_safe(v) for v in x)
+    return x
+
+
+def _from_safe(x):
+    if isinstance(x, dict):
+        if set(x) == {"__ndarray__"}:
+            return x["__ndarray__"].numpy()
+        return type(x)((k, _from_safe(v)) for k, v in x.items())
+    if isinstance(x, (list, tuple)):
+        return type(x)(_from_safe(v) for v in x)
+    return x
 
 
 def rng_state():
@@ -878,7 +911,7 @@ def evaluate(agent, args, run_dir, device, extra_fn, n_episodes):
 
 def train(args):
     # Setup ----------------------------------------------------------------------------------
-    ckpt = torch.load(args.resume, weights_only=False) if args.resume else None
+    ckpt = load_checkpoint(args.resume) if args.resume else None
     if ckpt is not None:
         for key in ("env_id", "num_envs", "num_steps", "network", "beta_schedule", "episodic_scaling", "count_key", "num_levels"):
             if ckpt["args"][key] != getattr(args, key):

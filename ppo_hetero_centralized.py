@@ -47,6 +47,7 @@ Usage:
 import json
 import math
 import os
+import pickle
 import random
 import re
 import signal
@@ -544,7 +545,7 @@ def resolve_args(args):
     if args.resume is not None:
         if not os.path.isfile(args.resume):
             raise ConfigError(f"--resume: no checkpoint at {args.resume}")
-        saved = torch.load(args.resume, weights_only=False)["args"]
+        saved = load_checkpoint(args.resume)["args"]
         for name in RESUME_MUST_MATCH:
             if saved[name] != getattr(args, name):
                 raise ConfigError(f"--resume: the checkpoint has --{name.replace('_', '-')} {saved[name]}, "
@@ -952,7 +953,7 @@ def train(args):
 
     global_step = update = 0
     if args.resume:
-        ckpt = torch.load(args.resume, weights_only=False)
+        ckpt = load_checkpoint(args.resume)
         global_step, update = ckpt["global_step"], ckpt["update"]
         for module, state in zip(actors + critics + actor_opts + critic_opts,
                                  ckpt["actors"] + ckpt["critics"] + ckpt["actor_optimizers"] + ckpt["critic_optimizers"]):
@@ -1304,10 +1305,42 @@ class RunLogger:
 
 
 def save_checkpoint(run_dir, state):
-    """Atomic: a crash while writing never leaves a half-written checkpoint behind."""
+    """Atomic: a crash while writing never leaves a half-written checkpoint behind. Numpy arrays
+    are stored as tensors, so the file loads with torch.load(weights_only=True): tensors,
+    numbers, strings, lists and dicts only, no pickled code (a shared checkpoint runs nothing)."""
     path = os.path.join(run_dir, "checkpoint.pt")
-    torch.save(state, path + ".tmp")
+    torch.save(_to_safe(state), path + ".tmp")
     os.replace(path + ".tmp", path)
+
+
+def load_checkpoint(path):
+    try:
+        return _from_safe(torch.load(path, weights_only=True))
+    except pickle.UnpicklingError:
+        raise ConfigError(f"--resume: {path} holds more than tensors, numbers, strings, lists and dicts "
+                          "(written by an older version of this script?), so it is not loaded") from None
+
+
+def _to_safe(x):
+    if isinstance(x, np.ndarray):
+        return {"__ndarray__": torch.from_numpy(np.ascontiguousarray(x))}
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, dict):
+        return type(x)((k, _to_safe(v)) for k, v in x.items())
+    if isinstance(x, (list, tuple)):
+        return type(x)(_to_safe(v) for v in x)
+    return x
+
+
+def _from_safe(x):
+    if isinstance(x, dict):
+        if set(x) == {"__ndarray__"}:
+            return x["__ndarray__"].numpy()
+        return type(x)((k, _from_safe(v)) for k, v in x.items())
+    if isinstance(x, (list, tuple)):
+        return type(x)(_from_safe(v) for v in x)
+    return x
 
 
 def main(argv=None):

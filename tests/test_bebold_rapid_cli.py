@@ -143,12 +143,12 @@ def test_rapid_resume_carries_the_buffer_on(tmp_path, monkeypatch):
                           "--progress-interval", "1000"]
     run_main(pr, first + ["--total-timesteps", "256"])
     path = tmp_path / "runs" / "r" / "checkpoint.pt"
-    ckpt = torch.load(path, weights_only=False)
+    ckpt = pr.load_checkpoint(path)
     n_episodes = ckpt["buffer"]["next_episode"]
     assert n_episodes > 0 and len(ckpt["buffer"]["actions"]) > 0
     assert len(ckpt["bc_optimizer"]["state"]) > 0
     run_main(pr, first + ["--total-timesteps", "512", "--resume", str(path)])
-    after = torch.load(path, weights_only=False)
+    after = pr.load_checkpoint(path)
     assert after["update"] == 4 and after["buffer"]["next_episode"] > n_episodes
     assert after["offpolicy_total"] >= ckpt["offpolicy_total"]
     assert run_main(pr, first + ["--total-timesteps", "768", "--resume", str(path), "--im", "counts"]) == 2

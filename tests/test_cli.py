@@ -112,7 +112,7 @@ def test_resume_carries_state_on(tmp_path, monkeypatch):
                           "--run-name", "r", "--progress-interval", "1000"]
     run_main(first + ["--total-timesteps", "256"])
     ckpt_path = tmp_path / "runs" / "r" / "checkpoint.pt"
-    ckpt = torch.load(ckpt_path, weights_only=False)
+    ckpt = pc.load_checkpoint(ckpt_path)
     assert ckpt["update"] == 2 and ckpt["global_step"] == 256
     counts_before = dict(ckpt["counts"])
     assert [len(h) for h in ckpt["adaptive"]["history"]] == [2] * 4
@@ -123,7 +123,7 @@ def test_resume_carries_state_on(tmp_path, monkeypatch):
     assert [r["update"] for r in rows] == [1, 2, 3, 4]
     assert [r["global_step"] for r in rows] == [128, 256, 384, 512]
     assert summary["global_step"] == 512
-    after = torch.load(ckpt_path, weights_only=False)
+    after = pc.load_checkpoint(ckpt_path)
     assert after["update"] == 4
     assert [len(h) for h in after["adaptive"]["history"]] == [4] * 4  # schedule history went on
     for key, n in counts_before.items():  # counts went on from the checkpoint's
@@ -155,7 +155,7 @@ def test_sigterm_stops_at_a_safe_point_and_can_resume(tmp_path):
     assert summary["interrupted"] is True and summary["global_step"] < 1_000_000
     rows = read_jsonl(metrics)
     assert rows[-1]["global_step"] == summary["global_step"]  # the metrics file is complete
-    ckpt = torch.load(tmp_path / "runs" / "sig" / "checkpoint.pt", weights_only=False)
+    ckpt = pc.load_checkpoint(tmp_path / "runs" / "sig" / "checkpoint.pt")
     assert ckpt["global_step"] == summary["global_step"]
 
 

@@ -314,7 +314,7 @@ def test_checkpoint_resume_and_a_refused_resume(tmp_path, monkeypatch):
     first = TINY + ["--map-dir", str(tmp_path / "maps"), "--run-name", "r", "--save-model", "--checkpoint-interval", "1"]
     run_main(ph, first)
     path = tmp_path / "runs" / "r" / "checkpoint.pt"
-    ckpt = torch.load(path, weights_only=False)
+    ckpt = ph.load_checkpoint(path)
     # the skilled view counts both agents' steps; the non-skilled one its own (the skilled
     # agent's are held back by the tree filter until its episodes end)
     assert ckpt["update"] == 2 and ckpt["global_step"] == 32
@@ -329,7 +329,7 @@ def test_checkpoint_resume_and_a_refused_resume(tmp_path, monkeypatch):
     assert summary["global_step"] == 64 and summary["updates"] == 4
     rows = (tmp_path / "runs" / "r" / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(r)["update"] for r in rows] == [1, 2, 3, 4] and "stale" not in rows[2]
-    after = torch.load(path, weights_only=False)
+    after = ph.load_checkpoint(path)
     assert after["counts"][0].sum() == 128  # the counts carried over
     assert run_main(ph, more + ["--setup", "1"]) == 2
 

@@ -85,12 +85,12 @@ def test_rnd_resume_carries_the_module_and_its_statistics_on(tmp_path, monkeypat
     first = SMALL[:-4] + ["--save-model", "--checkpoint-interval", "2", "--run-name", "r", "--progress-interval", "1000"]
     run_main(prnd, first + ["--total-timesteps", "256"])
     path = tmp_path / "runs" / "r" / "checkpoint.pt"
-    ckpt = torch.load(path, weights_only=False)
+    ckpt = prnd.load_checkpoint(path)
     count_before = ckpt["im_extra"]["obs_rms"]["count"]
     assert count_before > 128 * 4  # the random init steps and two rollouts
     assert len(ckpt["im_extra"]["optimizer"]["state"]) > 0
     run_main(prnd, first + ["--total-timesteps", "512", "--resume", str(path)])
-    after = torch.load(path, weights_only=False)
+    after = prnd.load_checkpoint(path)
     assert after["update"] == 4
     assert after["im_extra"]["obs_rms"]["count"] == pytest.approx(count_before + 2 * 128)
     assert after["im_extra"]["return_norm"]["rms"]["count"] > ckpt["im_extra"]["return_norm"]["rms"]["count"]
@@ -103,7 +103,7 @@ def test_ride_resume_carries_the_bonus_normaliser_and_refuses_a_switch(tmp_path,
     first = SMALL[:-4] + ["--save-model", "--checkpoint-interval", "2", "--run-name", "r", "--progress-interval", "1000"]
     run_main(pride, first + ["--total-timesteps", "256"])
     path = tmp_path / "runs" / "r" / "checkpoint.pt"
-    before = torch.load(path, weights_only=False)["im_extra"]["return_norm"]["rms"]["count"]
+    before = pride.load_checkpoint(path)["im_extra"]["return_norm"]["rms"]["count"]
     run_main(pride, first + ["--total-timesteps", "512", "--resume", str(path)])
-    assert torch.load(path, weights_only=False)["im_extra"]["return_norm"]["rms"]["count"] > before
+    assert pride.load_checkpoint(path)["im_extra"]["return_norm"]["rms"]["count"] > before
     assert run_main(pride, first + ["--total-timesteps", "768", "--resume", str(path), "--no-int-reward-norm"]) == 2

@@ -1,0 +1,56 @@
+"""Checkpoints hold only tensors, numbers, strings, lists and dicts: they load with
+torch.load(weights_only=True), so a checkpoint passed around runs no code when loaded. One
+that holds anything else (an older script's pickled numpy arrays) is refused in one line."""
+import numpy as np
+import pytest
+import torch
+
+from conftest import run_main
+import ppo_bebold as pb
+import ppo_counts as pc
+import ppo_hetero_centralized as ph
+import ppo_icm as picm
+import ppo_rapid_bebold as pr
+import ppo_ride as pride
+import ppo_rnd as prnd
+
+SMALL = ["--num-envs", "2", "--num-steps", "32", "--total-timesteps", "128", "--minibatch-size", "32",
+         "--env-workers", "0", "--torch-threads", "1", "--progress-interval", "1000"]
+EXTRA = {pr: ["--env", "MiniGrid-Empty-5x5-v0", "--bc-batch-size", "8"], prnd: [], pride: [], picm: [], pc: [], pb: []}
+HETERO = ["--num-steps", "8", "--total-timesteps", "16", "--num-envs-per-agent", "2", "--obs-norm-init-steps", "4",
+          "--torch-threads", "1", "--progress-interval", "1000", "--no-save-images", "--curiosity-type", "rnd",
+          "--config", "IC_CC", "--setup", "1"]
+
+
+def checkpoint_of(module, tmp_path):
+    if module is ph:
+        argv = HETERO + ["--map-dir", str(tmp_path / "maps")]
+    else:
+        argv = SMALL + EXTRA[module]
+    assert isinstance(run_main(module, argv + ["--run-name", "c", "--save-model"]), dict)
+    return tmp_path / "runs" / "c" / "checkpoint.pt"
+
+
+@pytest.mark.parametrize("module", [pc, pb, pr, prnd, pride, picm, ph], ids=lambda m: m.__name__)
+def test_checkpoints_load_weights_only(module, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    path = checkpoint_of(module, tmp_path)
+    raw = torch.load(path, weights_only=True)  # no pickled objects in there
+    state = module.load_checkpoint(path)
+    # what was a numpy array comes back as one (the RNG state, buffers, statistics)
+    assert isinstance(state["rng"]["numpy"][1], np.ndarray) and state["rng"]["numpy"][1].dtype == np.uint32
+    assert isinstance(raw["rng"]["numpy"][1], dict)
+
+
+@pytest.mark.parametrize("module", [pc, pr, prnd, ph], ids=lambda m: m.__name__)
+def test_a_checkpoint_with_pickled_objects_is_refused_in_one_line(module, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    path = checkpoint_of(module, tmp_path)
+    state = torch.load(path, weights_only=True)
+    state["rng"]["numpy"] = np.random.get_state()  # as the older scripts wrote it
+    torch.save(state, path)
+    argv = (HETERO + ["--map-dir", str(tmp_path / "maps")]) if module is ph else SMALL + EXTRA[module]
+    capsys.readouterr()
+    assert run_main(module, argv + ["--resume", str(path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "holds more than tensors" in err[0], err
