@@ -1,75 +1,36 @@
 """PPO with RIDE (rewarding impact-driven exploration) on procedurally generated MiniGrid.
 
-Thesis: A. Andres, "Intrinsic motivation for sample efficiency in RL" (2023), chapter 4
-(Sections 2.3.1 and 4.1; Eqs. 4.3, 4.4), RIDE as in Raileanu & Rocktaschel (2020). One file,
-CleanRL style.
+Thesis: A. Andres, "Intrinsic motivation for sample efficiency in RL" (2023), ch. 4 (Secs. 2.3.1,
+4.1; Eqs. 4.3, 4.4); RIDE as in Raileanu & Rocktaschel (2020).
 
-Intrinsic reward (RIDE)
-    r_int_t = ||phi(s_{t+1}) - phi(s_t)||_2 / sqrt(N_ep(s_{t+1}))          (Eqs. 4.3, 4.4)
-  phi is an embedding trained by a forward model f(phi(s), onehot a) -> 256 -> phi(s') and an
-  inverse model g(phi(s), phi(s')) -> 256 -> logits of a, with
-    L = 10 * MSE(f(phi(s), a), phi(s')) + 0.1 * CE(g(phi(s), phi(s')), a)
-  (``--forward-coef``, ``--inverse-coef``). The bonus pays for changing the embedding, i.e.
-  for actions that have an impact; the episodic count stops the agent from farming it by
-  going back and forth. Default ``--episodic-scaling ep`` (Eq. 4.4).
+    r_int_t = ||phi(s_{t+1}) - phi(s_t)||_2 / sqrt(N_ep(s_{t+1}))                  (Eqs. 4.3, 4.4)
+    L_phi = 10 MSE(f(phi(s), a), phi(s')) + 0.1 CE(g(phi(s), phi(s')), a)   (--forward-coef, --inverse-coef)
+    r_t = r_ext_t + beta_t * r_int_t, beta = 0.05, schedules as ppo_counts.py    (Eq. 2.25, Sec. 4.2.1)
+    --int-reward-norm: r_int / sigma(G_int), G the discounted intrinsic return          (Eq. 3.6)
 
-Bonus normalisation (``--int-reward-norm``, on by default; the thesis's ch. 4 code has none)
-    r_int_t / sigma(G_int),   G_int the discounted intrinsic return       (Eq. 3.6, as ppo_rnd.py)
-  Why: the embedding's scale is free, and it grows once the policy turns nearly deterministic
-  (the inverse model then fits better). Measured here on KeyCorridorS3R3 without it, the raw
-  bonus grew from under 0.1 to about 1 per step within 0.5M frames once the return passed
-  0.75; farming it through the 1/sqrt(N_ep) bonus of revisits then paid more than the goal, and
-  seeds 1 and 3 collapsed to a return of 0 after peaking at 0.84 and 0.80 (seed 2 reached 0.9
-  first, then collapsed too).
-  Dividing by sigma(G_int) keeps the bonus at the scale it starts with (0.02 to 0.06 per step
-  measured, while the raw distance still grew to ~1); then all three seeds reached 0.9 on
-  KS3R3 within 7M frames and none collapsed.
+phi is an embedding (--im-network, Table 4.5) shaped by a forward model f and an inverse model g;
+the bonus pays for actions that change it (that have an impact), and the episodic count stops
+the agent farming it by going back and forth (--episodic-scaling ep by default; none, first).
+The bonuses of a rollout are computed in one batch when it ends; after the PPO update the
+dynamics take --im-epochs steps on the whole rollout with their own Adam. One value head.
 
-Episodic scaling (``--episodic-scaling``, Sec. 4.2.2), per-env episodic counts N_ep of s'
-    none : r_int_t
-    ep   : r_int_t / sqrt(N_ep(s_{t+1}))                       (Eq. 4.4)
-    first: r_int_t * 1[N_ep(s_{t+1}) == 1]                     (the indicator of Eq. 4.5)
-  N_ep keys on the 7x7x3 view (``--count-key grid``: the full grid state, as RIDE's code).
+PPO defaults are the thesis's ch. 4 values (see ppo_counts.py). Where this file differs from the
+thesis's code (the why in docs/ride.md): the bonus is normalised by Eq. 3.6 by default (that code
+has none; --no-int-reward-norm); the embedding's input is scaled to [0, 1].
 
-Reward (Eq. 2.25), beta = 0.05 (thesis ch. 4)
-    r_t = r_ext_t + beta_t * r_int_t
-  ``--beta-schedule`` static | parametric (Eq. 4.7) | adaptive (Eq. 4.8/4.9) | ngu and
-  ``--divide-by-one-plus-beta`` work as in ppo_counts.py. One value head, one GAE (Eq. 2.18).
-
-When the IM module learns: the rollout's bonuses are computed in one batch when the rollout
-ends, by the module as it is then; after the PPO update the module takes ``--im-epochs`` (1)
-gradient steps on the whole rollout (num_envs x num_steps = 2048 transitions, one batch), with
-its own Adam (lr ``--im-learning-rate`` 1e-4, grad norm ``--im-max-grad-norm`` 0.5), as the
-thesis's code does.
-
-``--im-network`` (thesis Table 4.5): default = the conv embedding (3 x [Conv 3x3 s2 p1, 32 ch,
-ELU] -> 32 features); lightweight = MLP 147 -> 64 -> 64. With ``--network lightweight`` as well
-this is the thesis's "lw_tot"; with the default actor-critic it is "lw_im".
-
-PPO defaults as thesis ch. 4 (the same as ppo_counts.py): 16 envs x 128 steps, 4 epochs,
-minibatch 256, lr 1e-4, gamma 0.99, GAE lambda 0.95, clip 0.2, value coef 0.5, entropy
-0.0005, grad norm 0.5, no advantage normalisation.
-
-Autoreset: gymnasium 1.x vector envs run in SAME_STEP mode. The step that ends an episode
-returns the reset observation; the real last observation comes from ``infos["final_obs"]``.
-Bonuses and episodic counts use the real last observation, truncated episodes are
-bootstrapped from V(real last observation), true terminals are not bootstrapped.
-
-Usage:
-    python ppo_ride.py --env-id MiniGrid-MultiRoom-N7-S4-v0
+Usage:  python ppo_ride.py --env MiniGrid-KeyCorridorS3R3-v0
+Docs:   docs/ride.md. Checks, checkpoints, signals, logging and evaluation are in the appendix.
 """
 
 import difflib
 import json
 import math
-import multiprocessing as mp
 import os
 import pickle
 import random
 import signal
 import sys
 import time
-import zlib
 from collections import deque
 from dataclasses import asdict, dataclass
 from typing import Annotated, Literal, Optional
@@ -86,336 +47,76 @@ from minigrid.wrappers import ImgObsWrapper
 
 @dataclass
 class Args:
-    exp_name: str = os.path.basename(__file__)[: -len(".py")]
-    """the name of this experiment (part of the run name)"""
-    run_name: Optional[str] = None
-    """the run folder's name under runs/; default {env_id}__{exp_name}__{seed}__{unix time}"""
-    seed: int = 1
-    """seed of python, numpy and torch; env i is seeded with seed + 10000 * i"""
-    torch_deterministic: bool = True
-    """if toggled, `torch.backends.cudnn.deterministic=True`"""
-    cuda: bool = True
-    """if toggled, cuda is used when a GPU is available"""
-    torch_threads: int = 2
-    """torch threads in the update (0 = torch's default); the rollout leaves one core per env worker"""
-    env_workers: int = 1
-    """extra processes that step a share of the envs (0 = all here, gymnasium's SyncVectorEnv)"""
-    track: bool = False
-    """if toggled, the run is tracked with Weights and Biases (works with WANDB_MODE=offline)"""
-    wandb_project_name: str = "im-sample-efficiency"
-    """the wandb project name"""
-    wandb_entity: Optional[str] = None
-    """the entity (team) of the wandb project"""
-    capture_video: bool = False
-    """if toggled, env 0 is recorded with gymnasium's RecordVideo into runs/{run_name}/videos"""
-    save_model: bool = False
-    """if toggled, a checkpoint is written every --checkpoint-interval updates and at the end"""
-    checkpoint_interval: int = 50
-    """updates between two checkpoints (with --save-model)"""
-    resume: Optional[str] = None
-    """path of a checkpoint to continue from (the run goes on in that checkpoint's folder)"""
-    eval_episodes: int = 0
-    """episodes to evaluate the final policy on (0 = no evaluation)"""
-    progress_interval: float = 10.0
-    """seconds between two progress lines"""
-
-    # Environment
-    env_id: Annotated[str, tyro.conf.arg(aliases=("--env",))] = "MiniGrid-MultiRoom-N7-S4-v0"
-    """the MiniGrid environment id"""
-    total_timesteps: int = 5_000_000
-    """total environment frames of the run"""
-    num_envs: int = 16
-    """the number of parallel environments"""
-    num_steps: int = 128
-    """the number of steps per env in each rollout"""
-    optimal_return: Optional[float] = None
-    """100-episode mean extrinsic return that counts as optimal (default: the thesis's value)"""
-    num_levels: int = 0
-    """train on K fixed levels: every reset draws one of K level seeds (0 = a new level each episode)"""
+    # Intrinsic motivation
+    beta: float = 0.05  # intrinsic coefficient beta (Eq. 2.25; thesis ch. 4); the K of Eq. 4.7
+    beta_schedule: Literal["static", "parametric", "adaptive", "ngu"] = "static"  # Sec. 4.2.1
+    beta_decay_smoothness: float = 0.5  # B of Eq. 4.7
+    adaptive_window: int = 0  # rollouts in the adaptive average (0: all, 'ad'; 1000: 'ad1000')
+    episodic_scaling: Literal["none", "ep", "first"] = "ep"  # ep: / sqrt(N_ep(s')), first: N_ep(s') == 1
+    count_key: Literal["view", "grid"] = "view"  # counts keyed on the 7x7x3 view (thesis) or the full grid
+    divide_by_one_plus_beta: bool = False  # r = (r_ext + beta r_int) / (1 + beta), as the thesis's code
+    im_network: Literal["default", "lightweight"] = "default"  # the IM encoder: conv (32) or MLP 147-64-64
+    im_learning_rate: float = 1e-4  # learning rate of the IM networks' own Adam
+    im_max_grad_norm: float = 0.5  # gradient-norm clip of the IM networks
+    im_epochs: int = 1  # IM gradient steps per rollout, each on the whole rollout as one batch
+    forward_coef: float = 10.0  # weight of the forward model's MSE in the embedding loss
+    inverse_coef: float = 0.1  # weight of the inverse model's cross-entropy in the embedding loss
+    int_reward_norm: bool = True  # divide r_int by the running std of the intrinsic return (Eq. 3.6)
 
     # PPO
-    learning_rate: float = 1e-4
-    """the learning rate of the optimizer"""
-    anneal_lr: bool = False
-    """if toggled, the learning rate decays linearly to 0"""
-    adam_eps: float = 1e-8
-    """epsilon of Adam"""
-    gamma: float = 0.99
-    """the discount factor gamma"""
-    gae_lambda: float = 0.95
-    """the lambda of the generalized advantage estimation"""
-    minibatch_size: int = 256
-    """the minibatch size (must divide num_envs * num_steps)"""
-    update_epochs: int = 4
-    """the K epochs to update the policy"""
-    norm_adv: bool = False
-    """if toggled, advantages are normalised per minibatch"""
-    clip_coef: float = 0.2
-    """the surrogate clipping coefficient"""
-    clip_vloss: bool = False
-    """if toggled, the value loss is clipped as in the PPO paper"""
-    ent_coef: float = 0.0005
-    """coefficient of the entropy bonus"""
-    vf_coef: float = 0.5
-    """coefficient of the value loss"""
-    max_grad_norm: float = 0.5
-    """the maximum norm for gradient clipping"""
-    target_kl: Optional[float] = None
-    """the target KL divergence threshold for early stopping of the epochs"""
-    network: Literal["default", "lightweight"] = "default"
-    """default: shared conv trunk + two heads; lightweight: separate actor/critic MLPs 64-64"""
+    learning_rate: float = 1e-4  # the learning rate of the optimizer
+    anneal_lr: bool = False  # if toggled, the learning rate decays linearly to 0
+    adam_eps: float = 1e-8  # epsilon of Adam
+    gamma: float = 0.99  # the discount factor gamma
+    gae_lambda: float = 0.95  # the lambda of the generalized advantage estimation
+    minibatch_size: int = 256  # the minibatch size (must divide num_envs * num_steps)
+    update_epochs: int = 4  # the K epochs to update the policy
+    norm_adv: bool = False  # if toggled, advantages are normalised per minibatch
+    clip_coef: float = 0.2  # the surrogate clipping coefficient
+    clip_vloss: bool = False  # if toggled, the value loss is clipped as in the PPO paper
+    ent_coef: float = 0.0005  # coefficient of the entropy bonus
+    vf_coef: float = 0.5  # coefficient of the value loss
+    max_grad_norm: float = 0.5  # the maximum norm for gradient clipping
+    target_kl: Optional[float] = None  # the target KL divergence for early stopping of the epochs
+    network: Literal["default", "lightweight"] = "default"  # conv trunk + heads, or actor/critic MLPs 64-64
 
-    # Intrinsic motivation
-    beta: float = 0.05
-    """intrinsic coefficient beta (Eq. 2.25); the K of Eq. 4.7"""
-    beta_schedule: Literal["static", "parametric", "adaptive", "ngu"] = "static"
-    """how beta changes: static, parametric (Eq. 4.7), adaptive (Eq. 4.8/4.9), ngu (one beta per env)"""
-    beta_decay_smoothness: float = 0.5
-    """B of Eq. 4.7"""
-    adaptive_window: int = 0
-    """rollouts in the adaptive-beta average (0 = whole history, 'ad'; 1000 = 'ad1000')"""
-    episodic_scaling: Literal["none", "ep", "first"] = "ep"
-    """none, ep: times 1/sqrt(N_ep(s')), first: only on the first visit of s' in the episode"""
-    count_key: Literal["view", "grid"] = "view"
-    """what a count is keyed on: the 7x7x3 view (thesis) or the full grid state"""
-    divide_by_one_plus_beta: bool = False
-    """if toggled, r = (r_ext + beta r_int) / (1 + beta) as in the thesis's code"""
-    im_network: Literal["default", "lightweight"] = "default"
-    """the IM networks' encoder: default = conv embedding (32 features), lightweight = MLP 147-64-64"""
-    im_learning_rate: float = 1e-4
-    """learning rate of the IM module's own Adam"""
-    im_max_grad_norm: float = 0.5
-    """gradient-norm clip of the IM module"""
-    im_epochs: int = 1
-    """IM gradient steps per rollout, each on the whole rollout as one batch"""
-    forward_coef: float = 10.0
-    """weight of the forward model's MSE in the embedding loss"""
-    inverse_coef: float = 0.1
-    """weight of the inverse model's cross-entropy in the embedding loss"""
-    int_reward_norm: bool = True
-    """if toggled, r_int is divided by the running std of the discounted intrinsic return (Eq. 3.6)"""
+    # Environment
+    env_id: Annotated[str, tyro.conf.arg(aliases=("--env",))] = "MiniGrid-MultiRoom-N7-S4-v0"  # MiniGrid id
+    total_timesteps: int = 5_000_000  # total environment frames of the run
+    num_envs: int = 16  # the number of parallel environments
+    num_steps: int = 128  # the number of steps per env in each rollout
+    optimal_return: Optional[float] = None  # 100-episode mean that counts as optimal (default: the thesis's)
+
+    # Run management
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]  # the experiment's name (part of the run name)
+    run_name: Optional[str] = None  # folder under runs/; default {env_id}__{exp_name}__{seed}__{unix time}
+    seed: int = 1  # seed of python, numpy and torch; env i is seeded with seed + 10000 * i
+    torch_deterministic: bool = True  # if toggled, `torch.backends.cudnn.deterministic=True`
+    cuda: bool = True  # if toggled, cuda is used when a GPU is available
+    torch_threads: int = 1  # torch threads (0: torch's default); 1 stays fast on a shared machine
+    track: bool = False  # if toggled, the run is tracked with wandb (works with WANDB_MODE=offline)
+    wandb_project_name: str = "im-sample-efficiency"  # the wandb project name
+    wandb_entity: Optional[str] = None  # the entity (team) of the wandb project
+    capture_video: bool = False  # if toggled, env 0 is recorded into runs/{run_name}/videos
+    save_model: bool = False  # if toggled, checkpoints every --checkpoint-interval updates and at the end
+    checkpoint_interval: int = 50  # updates between two checkpoints (with --save-model)
+    resume: Optional[str] = None  # a checkpoint to continue from (the run goes on in its folder)
+    eval_episodes: int = 0  # episodes to evaluate the final policy on (0 = no evaluation)
+    progress_interval: float = 10.0  # seconds between two progress lines
 
 
 # [shared:env] -------------------------------------------------------------------------------
 # Identical in every MiniGrid script of this repo (tests/test_shared_blocks.py checks it).
-THESIS_MULTIROOM = {  # layouts the thesis uses that minigrid does not register: id -> (rooms, size)
-    "MiniGrid-MultiRoom-N7-S4-v0": (7, 4),
-    "MiniGrid-MultiRoom-N10-S4-v0": (10, 4),
-    "MiniGrid-MultiRoom-N7-S8-v0": (7, 8),
-    "MiniGrid-MultiRoom-N12-S10-v0": (12, 10),
-}
-OPTIMAL_RETURNS = {  # median return of an optimal policy over levels (thesis Sec. 4.3.1, ch. 5)
-    "MiniGrid-MultiRoom-N7-S4-v0": 0.77,
-    "MiniGrid-MultiRoom-N10-S4-v0": 0.76,
-    "MiniGrid-MultiRoom-N7-S8-v0": 0.65,
-    "MiniGrid-KeyCorridorS3R3-v0": 0.9,
-    "MiniGrid-KeyCorridorS4R3-v0": 0.9,
-    "MiniGrid-ObstructedMaze-2Dlh-v0": 0.95,
-}
-
-
-def register_thesis_envs():
-    for env_id, (rooms, size) in THESIS_MULTIROOM.items():
-        if env_id not in gym.registry:
-            gym.register(
-                env_id,
-                entry_point="minigrid.envs:MultiRoomEnv",
-                kwargs={"minNumRooms": rooms, "maxNumRooms": rooms, "maxRoomSize": size},
-            )
-
-
-class FullStateKey(gym.Wrapper):
-    """Adds info["state_key"]: the full grid, agent position/direction and carried object as bytes."""
-
-    def _key(self):
-        env = self.env.unwrapped
-        carrying = env.carrying.encode() if env.carrying is not None else (0, 0, 0)
-        extra = np.array([*env.agent_pos, env.agent_dir, *carrying], dtype=np.uint8)
-        return env.grid.encode().tobytes() + extra.tobytes()
-
-    def reset(self, **kwargs):
-        obs, info = self.env.reset(**kwargs)
-        info["state_key"] = self._key()
-        return obs, info
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        info["state_key"] = self._key()
-        return obs, reward, terminated, truncated, info
-
-
-class FixedLevels(gym.Wrapper):
-    """--num-levels K: every reset regenerates one of K fixed levels (thesis Fig. 5.10).
-
-    A seeded reset (the vector env's first one) seeds the draw; the autoresets that follow draw
-    the next level from it, so each env walks its own reproducible sequence over the K levels.
-    """
-
-    def __init__(self, env, level_seeds):
-        super().__init__(env)
-        self.level_seeds = [int(s) for s in level_seeds]
-        self.draw = np.random.default_rng(0)
-
-    def reset(self, *, seed=None, options=None):
-        if seed is not None:
-            self.draw = np.random.default_rng(seed)
-        return self.env.reset(seed=self.level_seeds[self.draw.integers(len(self.level_seeds))], options=options)
-
-
-def level_seeds(seed, num_levels):
-    """The K level seeds of a run: drawn from the run's seed, so other seeds get other levels."""
-    return np.random.SeedSequence(seed).generate_state(num_levels).tolist()
-
-
-class LevelId(gym.Wrapper):
-    """Adds info["level"] at every reset: a CRC32 of the initial grid and agent pose, the same for
-    the same level whatever seed produced it (used to measure a buffer's diversity of levels)."""
-
-    def reset(self, **kwargs):
-        obs, info = self.env.reset(**kwargs)
-        env = self.env.unwrapped
-        pose = np.array([*env.agent_pos, env.agent_dir], dtype=np.uint8).tobytes()
-        info["level"] = zlib.crc32(env.grid.encode().tobytes() + pose)
-        return obs, info
-
-
-def make_env(env_id, idx, args, run_dir):
-    def thunk():
-        if args.capture_video and idx == 0:
-            env = gym.make(env_id, render_mode="rgb_array")
-            env = gym.wrappers.RecordVideo(env, os.path.join(run_dir, "videos"), disable_logger=True)
-        else:
-            env = gym.make(env_id)
-        if args.num_levels > 0:
-            env = FixedLevels(env, level_seeds(args.seed, args.num_levels))
-        env = LevelId(env)
-        env = ImgObsWrapper(env)  # the 7x7x3 egocentric view as raw integer codes
-        if args.count_key == "grid":
-            env = FullStateKey(env)
-        return gym.wrappers.RecordEpisodeStatistics(env)
-
-    return thunk
-
-
-def make_envs(args, run_dir, num_envs=None, capture_video=None):
-    num_envs = num_envs or args.num_envs
-    env_args = args if capture_video is None else _replace(args, capture_video=capture_video)
-    env_fns = [make_env(args.env_id, i, env_args, run_dir) for i in range(num_envs)]
-    workers = min(args.env_workers, num_envs - 1)
-    if workers > 0 and "fork" in mp.get_all_start_methods():
-        envs = GroupedVectorEnv(env_fns, workers)
-    else:
-        envs = gym.vector.SyncVectorEnv(env_fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-    # The whole loop relies on SAME_STEP semantics (see the docstring): fail loudly otherwise.
-    assert envs.metadata["autoreset_mode"] == gym.vector.AutoresetMode.SAME_STEP
-    return envs
-
-
-def _spin_recv(remote, spin_s):
-    """Polls for up to spin_s before blocking: waking a sleeping process costs ~0.5 ms here,
-    as long as stepping 8 MiniGrid envs, so a blocking handoff per step halves the speed."""
-    deadline = time.perf_counter() + spin_s
-    while not remote.poll() and time.perf_counter() < deadline:
-        pass
-    return remote.recv()
-
-
-def _group_worker(remote, parent_remote, env_fns):
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
-    parent_remote.close()
-    envs = gym.vector.SyncVectorEnv(env_fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-    try:
-        while True:
-            cmd, data = _spin_recv(remote, 0.005)
-            if cmd == "step":
-                remote.send(envs.step(data))
-            elif cmd == "reset":
-                remote.send(envs.reset(seed=data))
-            else:
-                break
-    except EOFError:  # the main process went away
-        pass
-    finally:
-        envs.close()
-
-
-class GroupedVectorEnv(gym.vector.VectorEnv):
-    """SyncVectorEnv semantics (SAME_STEP autoreset, same per-env seeds, same infos), with the
-    envs split into groups: this process steps the first group while `workers` forked
-    processes step the others, so both cores step envs during the rollout.
-
-    Why not gymnasium's AsyncVectorEnv: it runs one process per env, and 16 processes on 2
-    cores step MiniGrid (pure Python) slower than one SyncVectorEnv.
-    """
-
-    def __init__(self, env_fns, workers):
-        ctx = mp.get_context("fork")  # env thunks are closures: fork needs no pickling
-        bounds = np.linspace(0, len(env_fns), workers + 2).astype(int)
-        self.slices = [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:])]
-        self.remotes, self.processes = [], []
-        for sl in self.slices[1:]:
-            remote, child = ctx.Pipe()
-            p = ctx.Process(target=_group_worker, args=(child, remote, env_fns[sl]), daemon=True)
-            p.start()
-            child.close()
-            self.remotes.append(remote)
-            self.processes.append(p)
-        self.local = gym.vector.SyncVectorEnv(env_fns[self.slices[0]], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-        self.num_envs = len(env_fns)
-        self.single_observation_space = self.local.single_observation_space
-        self.single_action_space = self.local.single_action_space
-        self.metadata = dict(self.local.metadata)
-        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, self.num_envs)
-        self.action_space = gym.vector.utils.batch_space(self.single_action_space, self.num_envs)
-
-    def _gather(self, results):
-        infos = {}
-        for sl, res in zip(self.slices, results):
-            for j in range(sl.stop - sl.start):
-                infos = self._add_info(infos, _info_of_env(res[-1], j), sl.start + j)
-        return infos
-
-    def reset(self, *, seed=None, options=None):
-        seeds = seed if isinstance(seed, list) else [None if seed is None else seed + i for i in range(self.num_envs)]
-        for remote, sl in zip(self.remotes, self.slices[1:]):
-            remote.send(("reset", seeds[sl]))
-        results = [self.local.reset(seed=seeds[self.slices[0]])] + [remote.recv() for remote in self.remotes]
-        return np.concatenate([r[0] for r in results]), self._gather(results)
-
-    def step(self, actions):
-        for remote, sl in zip(self.remotes, self.slices[1:]):
-            remote.send(("step", actions[sl]))
-        results = [self.local.step(actions[self.slices[0]])]
-        results += [_spin_recv(remote, 0.05) for remote in self.remotes]
-        obs, rew, term, trunc = (np.concatenate([r[k] for r in results]) for k in range(4))
-        return obs, rew, term, trunc, self._gather(results)
-
-    def close_extras(self, **kwargs):
-        for remote in self.remotes:
-            try:
-                remote.send(("close", None))
-            except (BrokenPipeError, EOFError):
-                pass
-        for p in self.processes:
-            p.join(timeout=5)
-        self.local.close()
-
-
-def _replace(args, **changes):
-    return type(args)(**{**asdict(args), **changes})
-
-
 def env_seeds(seed, num_envs, offset=0):
     """Env i gets seed + 10000 * i (as the thesis's code); offset moves a resumed run to new levels."""
     return [seed + 10000 * i + offset for i in range(num_envs)]
 
 
 def split_autoreset(next_obs, terminated, truncated, infos):
-    """SAME_STEP autoreset: returns (real next obs, per-env final info or None, done mask).
-
-    For an env whose episode ended at this step, next_obs holds the reset observation and the
-    real last one is infos["final_obs"][i]; every other env's real next obs is next_obs[i].
-    """
+    """gymnasium 1.x SAME_STEP autoreset: the step that ends an episode returns the reset
+    observation, and the real last one is infos["final_obs"][i]. Returns (real next obs, per-env
+    final info or None, done mask): bonuses and episodic counts use the real s', a truncation is
+    bootstrapped from V(real s'), a terminal is not bootstrapped."""
     done = np.logical_or(terminated, truncated)
     real_next_obs = next_obs
     final_infos = [None] * len(done)
@@ -436,81 +137,36 @@ def _info_of_env(info, i):
 # [/shared:env] ------------------------------------------------------------------------------
 
 
-# [shared:checks] ----------------------------------------------------------------------------
-class ConfigError(Exception):
-    """Bad input, reported as one line before any env or network is built."""
+# [shared:make_env] --------------------------------------------------------------------------
+# Identical in the chapter 4 scripts (ppo_counts, ppo_rnd, ppo_ride, ppo_icm).
+def make_env(env_id, idx, args, run_dir):
+    def thunk():
+        if args.capture_video and idx == 0:
+            env = gym.make(env_id, render_mode="rgb_array")
+            env = gym.wrappers.RecordVideo(env, os.path.join(run_dir, "videos"), disable_logger=True)
+        else:
+            env = gym.make(env_id)
+        env = ImgObsWrapper(env)  # the 7x7x3 egocentric view as raw integer codes
+        if args.count_key == "grid":
+            env = FullStateKey(env)
+        return gym.wrappers.RecordEpisodeStatistics(env)
+
+    return thunk
 
 
-def check_common_args(args):
-    register_thesis_envs()
-    if args.env_id not in gym.registry:
-        minigrid_ids = [i for i in gym.registry if i.startswith("MiniGrid-")]
-        close = difflib.get_close_matches(args.env_id, minigrid_ids, n=3, cutoff=0.6)
-        hint = f"; did you mean {', '.join(close)}?" if close else ""
-        raise ConfigError(f"unknown env id '{args.env_id}'{hint}")
-    entry = str(gym.registry[args.env_id].entry_point)
-    if not entry.startswith("minigrid"):
-        raise ConfigError(f"'{args.env_id}' is not a MiniGrid env; this script needs the 7x7x3 MiniGrid view")
-    for name in ("num_envs", "num_steps", "minibatch_size", "update_epochs", "total_timesteps",
-                 "checkpoint_interval"):
-        if getattr(args, name) <= 0:
-            raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    for name in ("learning_rate", "adam_eps", "progress_interval"):
-        if not getattr(args, name) > 0:
-            raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    for name in ("ent_coef", "vf_coef", "clip_coef", "max_grad_norm", "beta", "eval_episodes",
-                 "torch_threads", "env_workers", "num_levels"):
-        if getattr(args, name) < 0:
-            raise ConfigError(f"--{name.replace('_', '-')} must not be negative, got {getattr(args, name)}")
-    for name in ("gamma", "gae_lambda"):
-        if not 0.0 <= getattr(args, name) <= 1.0:
-            raise ConfigError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
-    if args.target_kl is not None and args.target_kl <= 0:
-        raise ConfigError(f"--target-kl must be positive, got {args.target_kl}")
-    batch_size = args.num_envs * args.num_steps
-    if batch_size % args.minibatch_size != 0:
-        raise ConfigError(
-            f"num_envs * num_steps = {batch_size} is not divisible by --minibatch-size {args.minibatch_size}"
-        )
-    if args.total_timesteps < batch_size:
-        raise ConfigError(
-            f"--total-timesteps {args.total_timesteps} is smaller than one batch (num_envs * num_steps = {batch_size})"
-        )
-    if args.optimal_return is not None and args.optimal_return <= 0:
-        raise ConfigError(f"--optimal-return must be positive, got {args.optimal_return}")
-    if args.resume is not None and not os.path.isfile(args.resume):
-        raise ConfigError(f"--resume: no checkpoint file at '{args.resume}'")
-    if args.capture_video:
-        try:
-            import moviepy  # noqa: F401  (RecordVideo needs it to write the files)
-        except ImportError:
-            raise ConfigError("--capture-video needs the optional package moviepy: pip install moviepy") from None
-    if args.track:
-        try:
-            import wandb  # noqa: F401
-        except ImportError:
-            raise ConfigError("--track needs wandb: pip install wandb") from None
+def make_envs(args, run_dir, num_envs=None, capture_video=None):
+    """gymnasium's SyncVectorEnv in this process: the fastest here once the machine is shared
+    (docs/results.md, throughput)."""
+    env_args = args if capture_video is None else _replace(args, capture_video=capture_video)
+    env_fns = [make_env(args.env_id, i, env_args, run_dir) for i in range(num_envs or args.num_envs)]
+    return gym.vector.SyncVectorEnv(env_fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
 
 
-# [/shared:checks] ---------------------------------------------------------------------------
+def eval_args(args):
+    return args  # evaluation is on new levels: every episode is one
 
 
-def check_args(args):
-    check_common_args(args)
-    if args.beta_decay_smoothness <= 0:
-        raise ConfigError(f"--beta-decay-smoothness must be positive, got {args.beta_decay_smoothness}")
-    if args.adaptive_window < 0:
-        raise ConfigError(f"--adaptive-window must not be negative, got {args.adaptive_window}")
-    if args.beta_schedule == "ngu" and args.num_envs < 2:
-        raise ConfigError("--beta-schedule ngu needs at least 2 envs (one per beta)")
-    for name in ("im_learning_rate", "im_max_grad_norm"):
-        if not getattr(args, name) > 0:
-            raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    if args.im_epochs <= 0:
-        raise ConfigError(f"--im-epochs must be positive, got {args.im_epochs}")
-    for name in ("forward_coef", "inverse_coef"):
-        if getattr(args, name) < 0:
-            raise ConfigError(f"--{name.replace('_', '-')} must not be negative, got {getattr(args, name)}")
+# [/shared:make_env] -------------------------------------------------------------------------
 
 
 # [shared:networks] --------------------------------------------------------------------------
@@ -528,15 +184,21 @@ def conv_embedding(in_channels):
     return nn.Sequential(*layers, nn.Flatten())
 
 
-class Agent(nn.Module):
-    """Actor-critic on the raw 7x7x3 codes (as floats, not divided by 255, as the thesis's code).
+def mlp(n_in, n_out, std):
+    """The lightweight actor or critic: n_in -> 64 -> 64 -> n_out, ReLU (thesis Fig. 4.4b)."""
+    return nn.Sequential(layer_init(nn.Linear(n_in, 64)), nn.ReLU(), layer_init(nn.Linear(64, 64)), nn.ReLU(),
+                         layer_init(nn.Linear(64, n_out), std=std))
 
-    default: shared conv trunk -> Linear 256 -> policy and value heads (thesis Fig. 4.4a).
-    lightweight: separate actor and critic MLPs 147 -> 64 -> 64 (Fig. 4.4b, Table 4.4 "lw"),
-    trained by one Adam (per-parameter, so the same as one Adam each, but the gradient norm
-    is clipped over both together).
-    extra_inputs > 0 appends that many scalars (the NGU beta) to the features.
-    """
+
+# [/shared:networks] -------------------------------------------------------------------------
+
+
+# [shared:agent_ngu] -------------------------------------------------------------------------
+# Identical in the scripts whose thesis experiments run the NGU beta (ppo_counts, ppo_rnd, ppo_ride).
+class Agent(nn.Module):
+    """Actor-critic on the raw 7x7x3 codes (floats, not divided by 255, as the thesis's code).
+    default: conv trunk -> Linear 256 -> policy and value heads (Fig. 4.4a); lightweight: separate
+    actor and critic MLPs (Fig. 4.4b) under one Adam. extra_inputs: the NGU beta, appended."""
 
     def __init__(self, obs_shape, n_actions, network="default", extra_inputs=0):
         super().__init__()
@@ -550,29 +212,16 @@ class Agent(nn.Module):
             self.actor = layer_init(nn.Linear(256, n_actions), std=0.01)
             self.critic = layer_init(nn.Linear(256, 1), std=1.0)
         else:
-            n_in = h * w * c + extra_inputs
-            self.actor = nn.Sequential(
-                layer_init(nn.Linear(n_in, 64)), nn.ReLU(),
-                layer_init(nn.Linear(64, 64)), nn.ReLU(),
-                layer_init(nn.Linear(64, n_actions), std=0.01),
-            )
-            self.critic = nn.Sequential(
-                layer_init(nn.Linear(n_in, 64)), nn.ReLU(),
-                layer_init(nn.Linear(64, 64)), nn.ReLU(),
-                layer_init(nn.Linear(64, 1), std=1.0),
-            )
+            self.actor = mlp(h * w * c + extra_inputs, n_actions, std=0.01)
+            self.critic = mlp(h * w * c + extra_inputs, 1, std=1.0)
 
     def forward(self, obs, extra=None):
         """obs: (B, 7, 7, 3) float; extra: (B, k) or None. Returns (logits, value)."""
-        if self.network == "default":
-            x = self.trunk(obs.permute(0, 3, 1, 2))
-            if extra is not None:
-                x = torch.cat([x, extra], dim=1)
-            x = self.body(x)
-            return self.actor(x), self.critic(x).squeeze(-1)
-        x = obs.flatten(1)
+        x = self.trunk(obs.permute(0, 3, 1, 2)) if self.network == "default" else obs.flatten(1)
         if extra is not None:
             x = torch.cat([x, extra], dim=1)
+        if self.network == "default":
+            x = self.body(x)
         return self.actor(x), self.critic(x).squeeze(-1)
 
     def get_value(self, obs, extra=None):
@@ -586,32 +235,24 @@ class Agent(nn.Module):
         return action, dist.log_prob(action), dist.entropy(), value
 
 
-# [/shared:networks] -------------------------------------------------------------------------
+# [/shared:agent_ngu] ------------------------------------------------------------------------
 
 
 # [shared:im] --------------------------------------------------------------------------------
 # Identical in ppo_rnd.py, ppo_ride.py and ppo_icm.py (tests/test_shared_blocks.py checks it).
 class Embedding(nn.Module):
-    """The IM networks' state encoder (--im-network, thesis Table 4.5 "lw_im").
-
-    default: the conv embedding, 3 x [Conv 3x3 s2 p1, 32 ch, ELU] -> 32 features;
-    lightweight: MLP 147 -> 64 -> 64 (ReLU). Input: (B, 7, 7, 3) floats.
-
-    scale_input divides the view's codes by their channel's largest value (object 10, colour 5,
-    state 2), so the input lies in [0, 1]; the IM networks keep PyTorch's default
-    initialisation. Why: on raw codes with the actor-critic's orthogonal init,
-    ||phi(s') - phi(s)|| is about 1.2 on random MiniGrid transitions (0.13 with the default
-    init, 0.03 with both), and with beta = 0.05 RIDE's bonus then swamps the extrinsic reward:
-    measured here on MN7S4, the policy's entropy collapsed within 100k frames onto
-    bonus-farming and the return stayed 0 at 2.3M frames. RND standardises its input itself
-    (Eq. 3.7) and passes scale_input=False then.
-    """
+    """The IM networks' state encoder (--im-network, thesis Table 4.5 "lw_im"): default, the conv
+    embedding 3 x [Conv 3x3 s2 p1, 32 ch, ELU] -> 32 features; lightweight, MLP 147 -> 64 -> 64
+    (ReLU). scale_input divides the codes by each channel's largest value (object 10, colour 5,
+    state 2) and the networks keep PyTorch's default init, so phi stays small (why: docs/ride.md);
+    RND standardises its input itself (Eq. 3.7) and passes scale_input=False then."""
 
     def __init__(self, obs_shape, im_network="default", scale_input=True):
         super().__init__()
         h, w, c = obs_shape
         top = [max(OBJECT_TO_IDX.values()), max(COLOR_TO_IDX.values()), max(STATE_TO_IDX.values())]
-        self.register_buffer("scale", torch.tensor(top if scale_input and c == 3 else [1.0] * c, dtype=torch.float32))
+        scale = top if scale_input and c == 3 else [1.0] * c
+        self.register_buffer("scale", torch.tensor(scale, dtype=torch.float32))
         self.conv = im_network == "default"
         if self.conv:
             layers = []
@@ -621,7 +262,8 @@ class Embedding(nn.Module):
             with torch.no_grad():
                 self.out_features = self.net(torch.zeros(1, c, h, w)).shape[1]
         else:
-            self.net = nn.Sequential(nn.Flatten(), nn.Linear(h * w * c, 64), nn.ReLU(), nn.Linear(64, 64), nn.ReLU())
+            self.net = nn.Sequential(nn.Flatten(), nn.Linear(h * w * c, 64), nn.ReLU(),
+                                     nn.Linear(64, 64), nn.ReLU())
             self.out_features = 64
 
     def forward(self, obs):
@@ -652,7 +294,7 @@ class EpisodicScale:
 
 
 def im_step(module, optimizer, loss, max_grad_norm):
-    """One gradient step of an IM module with its own optimiser and gradient clipping."""
+    """One gradient step of an IM network with its own optimiser and gradient clipping."""
     optimizer.zero_grad()
     loss.backward()
     nn.utils.clip_grad_norm_(module.parameters(), max_grad_norm)
@@ -734,67 +376,36 @@ class Dynamics(nn.Module):
         onehot = nn.functional.one_hot(actions, self.n_actions).to(phi.dtype)
         return self.forward_model(torch.cat([phi, onehot], dim=1))
 
-    def forward(self, obs, next_obs, actions):
-        """Returns phi(s), phi(s'), the forward prediction f(phi(s), a) and the inverse logits."""
-        phi, phi_next = self.phi(obs), self.phi(next_obs)
-        logits = self.inverse_model(torch.cat([phi, phi_next], dim=1))
-        return phi, phi_next, self.predict(phi, actions), logits
-
     def losses(self, obs, next_obs, actions):
         """Forward MSE (over features and batch) and inverse cross-entropy on one batch. As in
         RIDE's code, both flow into phi: the inverse loss keeps phi from collapsing."""
-        _, phi_next, predicted, logits = self(obs, next_obs, actions)
-        return ((predicted - phi_next) ** 2).mean(), nn.functional.cross_entropy(logits, actions)
+        phi, phi_next = self.phi(obs), self.phi(next_obs)
+        logits = self.inverse_model(torch.cat([phi, phi_next], dim=1))
+        forward_loss = ((self.predict(phi, actions) - phi_next) ** 2).mean()
+        return forward_loss, nn.functional.cross_entropy(logits, actions)
 
 
-class IntrinsicModuleBase(nn.Module):
-    """The Dynamics model with its own Adam, trained with forward_coef * forward MSE +
-    inverse_coef * inverse CE; the subclass says what the bonus is."""
-
-    def __init__(self, obs_shape, n_actions, args):
-        super().__init__()
-        self.dynamics = Dynamics(obs_shape, n_actions, args.im_network)
-        self.optimizer = torch.optim.Adam(self.dynamics.parameters(), lr=args.im_learning_rate)
-        self.max_grad_norm = args.im_max_grad_norm
-        self.forward_coef, self.inverse_coef = args.forward_coef, args.inverse_coef
-        self.return_norm = IntrinsicReturnNorm(args.num_envs, args.gamma) if args.int_reward_norm else None
-
-    def setup(self, args, run_dir):
-        """Nothing to initialise: the inputs are scaled to [0, 1] by the embedding itself."""
-
-    def normalize(self, r_int):
-        return self.return_norm(r_int) if self.return_norm is not None else r_int
-
-    def update(self, obs, next_obs, actions):
-        forward_loss, inverse_loss = self.dynamics.losses(obs, next_obs, actions)
-        loss = self.forward_coef * forward_loss + self.inverse_coef * inverse_loss
-        return {"losses/im_loss": im_step(self.dynamics, self.optimizer, loss, self.max_grad_norm),
-                "losses/forward_loss": forward_loss.item(), "losses/inverse_loss": inverse_loss.item()}
-
-    def extra_state(self):
-        return {"optimizer": self.optimizer.state_dict(),
-                "return_norm": self.return_norm.state_dict() if self.return_norm is not None else None}
-
-    def load_extra_state(self, state):
-        self.optimizer.load_state_dict(state["optimizer"])
-        if self.return_norm is not None:
-            self.return_norm.load_state_dict(state["return_norm"])
+def dynamics_update(dynamics, optimizer, args, obs, next_obs, actions):
+    """One step on forward_coef * forward MSE + inverse_coef * inverse CE (RIDE's 10 and 0.1)."""
+    forward_loss, inverse_loss = dynamics.losses(obs, next_obs, actions)
+    loss = args.forward_coef * forward_loss + args.inverse_coef * inverse_loss
+    return {"losses/im_loss": im_step(dynamics, optimizer, loss, args.im_max_grad_norm),
+            "losses/forward_loss": forward_loss.item(), "losses/inverse_loss": inverse_loss.item()}
 
 
 # [/shared:dynamics] -------------------------------------------------------------------------
 
 
-# Intrinsic motivation: RIDE -------------------------------------------------------------------
-class IntrinsicModule(IntrinsicModuleBase):
-    """RIDE: r_int = ||phi(s') - phi(s)||_2 (Eq. 4.3); the training loop multiplies it by the
-    episodic factor (default ep: 1/sqrt(N_ep(s')), Eq. 4.4)."""
-
-    def rewards(self, obs, next_obs, actions):
-        phi, phi_next = self.dynamics.phi(obs), self.dynamics.phi(next_obs)
-        return torch.linalg.vector_norm(phi_next - phi, dim=1)
+# Intrinsic motivation: RIDE ---------------------------------------------------------------------
+def ride_bonus(dynamics, obs, next_obs, actions):
+    """RIDE: r_int = ||phi(s') - phi(s)||_2 (Eq. 4.3), the embedding's change; the loop multiplies
+    it by the episodic factor (default ep: 1/sqrt(N_ep(s')), Eq. 4.4)."""
+    phi, phi_next = dynamics.phi(obs), dynamics.phi(next_obs)
+    return torch.linalg.vector_norm(phi_next - phi, dim=1)
 
 
 # [shared:beta] ------------------------------------------------------------------------------
+# Identical in ppo_counts, ppo_rnd and ppo_ride (the scripts of the thesis's Table 4.2).
 def parametric_beta(t, F, K, A, B):
     """Eq. 4.7: a sigmoid decay from ~K at t=0 to ~A at t=F; B sets how smooth it is."""
     return A + (K - A) / (1.0 + np.exp(-16.0 * B * (1.0 - np.asarray(t, dtype=np.float64) / F))) ** 20
@@ -831,6 +442,20 @@ class AdaptiveBeta:
         self.history = [deque(h, maxlen=self.window or None) for h in state["history"]]
 
 
+def rollout_beta(args, adaptive, env_betas, r_int, step0):
+    """beta_t of every (step, env) of a (T, N) rollout under --beta-schedule."""
+    T, N = r_int.shape
+    if args.beta_schedule == "static":
+        return np.full((T, N), args.beta, dtype=np.float32)
+    if args.beta_schedule == "parametric":  # at the frames taken before each step
+        b = parametric_beta(step0 + N * np.arange(T), args.total_timesteps, args.beta, args.beta / 100.0,
+                            args.beta_decay_smoothness)
+        return np.repeat(b[:, None], N, axis=1).astype(np.float32)
+    if args.beta_schedule == "adaptive":  # G: each env's intrinsic sum over this rollout
+        return np.repeat(adaptive(r_int.sum(axis=0))[None, :], T, axis=0)
+    return np.repeat(env_betas[None, :], T, axis=0)
+
+
 def combine_rewards(r_ext, r_int, beta, divide_by_one_plus_beta=False):
     """Eq. 2.25, r = r_ext + beta r_int; optionally divided by (1 + beta) as the thesis's code."""
     r = r_ext + beta * r_int
@@ -840,15 +465,11 @@ def combine_rewards(r_ext, r_int, beta, divide_by_one_plus_beta=False):
 # [/shared:beta] -----------------------------------------------------------------------------
 
 
-# [shared:ppo] -------------------------------------------------------------------------------
+# [shared:ppo_ngu] ---------------------------------------------------------------------------
 def compute_gae(rewards, values, dones, bootstrap, next_value, gamma, gae_lambda):
-    """GAE (Eq. 2.18) over a (T, N) rollout.
-
-    dones[t]: the episode ended with step t (terminated or truncated). bootstrap[t]: for a
-    truncated step, V(real last observation), else 0, so a truncation is bootstrapped and a
-    true terminal is not. next_value: V(s_T) of the observation after the rollout.
-    Returns (advantages, returns), both (T, N) float32.
-    """
+    """GAE (Eq. 2.18) over a (T, N) rollout. dones[t]: the episode ended with step t; bootstrap[t]:
+    V(real last obs) where it was a truncation, else 0 (a terminal is not bootstrapped);
+    next_value: V(s_T). Returns (advantages, returns), both (T, N) float32."""
     T = rewards.shape[0]
     advantages = np.zeros_like(rewards, dtype=np.float32)
     last = np.zeros(rewards.shape[1], dtype=np.float32)
@@ -861,11 +482,6 @@ def compute_gae(rewards, values, dones, bootstrap, next_value, gamma, gae_lambda
     return advantages, advantages + values
 
 
-def explained_variance(y_pred, y_true):
-    var_y = np.var(y_true)
-    return float("nan") if var_y == 0 else float(1 - np.var(y_true - y_pred) / var_y)
-
-
 def ppo_update(agent, optimizer, args, b, device):
     """Clipped-surrogate PPO over the flattened batch b (dict of tensors). Returns loss stats."""
     batch_size = b["obs"].shape[0]
@@ -876,9 +492,8 @@ def ppo_update(agent, optimizer, args, b, device):
         for start in range(0, batch_size, args.minibatch_size):
             mb = torch.as_tensor(inds[start:start + args.minibatch_size], device=device)
             extra = b["extra"][mb] if b["extra"] is not None else None
-            _, newlogprob, entropy, newvalue = agent.get_action_and_value(
-                b["obs"][mb], extra, b["actions"][mb]
-            )
+            _, newlogprob, entropy, newvalue = agent.get_action_and_value(b["obs"][mb], extra,
+                                                                          b["actions"][mb])
             logratio = newlogprob - b["logprobs"][mb]
             ratio = logratio.exp()
             with torch.no_grad():
@@ -888,14 +503,12 @@ def ppo_update(agent, optimizer, args, b, device):
             mb_adv = b["advantages"][mb]
             if args.norm_adv:
                 mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
-            pg_loss = torch.max(
-                -mb_adv * ratio, -mb_adv * torch.clamp(ratio, 1 - args.clip_coef, 1 + args.clip_coef)
-            ).mean()
+            clipped = torch.clamp(ratio, 1 - args.clip_coef, 1 + args.clip_coef)
+            pg_loss = torch.max(-mb_adv * ratio, -mb_adv * clipped).mean()
             if args.clip_vloss:
                 v_unclipped = (newvalue - b["returns"][mb]) ** 2
-                v_clipped = b["values"][mb] + torch.clamp(
-                    newvalue - b["values"][mb], -args.clip_coef, args.clip_coef
-                )
+                v_clipped = b["values"][mb] + torch.clamp(newvalue - b["values"][mb],
+                                                          -args.clip_coef, args.clip_coef)
                 v_loss = 0.5 * torch.max(v_unclipped, (v_clipped - b["returns"][mb]) ** 2).mean()
             else:
                 v_loss = 0.5 * ((newvalue - b["returns"][mb]) ** 2).mean()
@@ -907,20 +520,417 @@ def ppo_update(agent, optimizer, args, b, device):
             optimizer.step()
         if args.target_kl is not None and approx_kls[-1] > args.target_kl:
             break
-    return {
-        "losses/value_loss": v_loss.item(),
-        "losses/policy_loss": pg_loss.item(),
-        "losses/entropy": entropy_loss.item(),
-        "losses/old_approx_kl": float(np.mean(old_approx_kls)),
-        "losses/approx_kl": float(np.mean(approx_kls)),
-        "losses/clipfrac": float(np.mean(clipfracs)),
-    }
+    return {"losses/value_loss": v_loss.item(), "losses/policy_loss": pg_loss.item(),
+            "losses/entropy": entropy_loss.item(), "losses/old_approx_kl": float(np.mean(old_approx_kls)),
+            "losses/approx_kl": float(np.mean(approx_kls)), "losses/clipfrac": float(np.mean(clipfracs))}
 
 
-# [/shared:ppo] ------------------------------------------------------------------------------
+# [/shared:ppo_ngu] --------------------------------------------------------------------------
 
 
-# [shared:logging] ---------------------------------------------------------------------------
+def train(args):
+    run_dir, ckpt = open_run(args, resume_keys=("network", "im_network", "beta_schedule", "episodic_scaling",
+                                                "count_key", "int_reward_norm"))
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    if args.torch_threads > 0:
+        torch.set_num_threads(args.torch_threads)
+    torch.distributions.Distribution.set_default_validate_args(False)  # checks cost ~30% of a forward
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+
+    envs = make_envs(args, run_dir)
+    obs_shape = envs.single_observation_space.shape
+    N, T = args.num_envs, args.num_steps
+    batch_size = N * T
+    ngu = args.beta_schedule == "ngu"
+    n_actions = envs.single_action_space.n
+    agent = Agent(obs_shape, n_actions, args.network, extra_inputs=1 if ngu else 0).to(device)
+    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps)
+
+    # Intrinsic motivation: RIDE's embedding and models, the episodic factor, and beta
+    dynamics = Dynamics(obs_shape, n_actions, args.im_network).to(device)
+    im_optimizer = torch.optim.Adam(dynamics.parameters(), lr=args.im_learning_rate)
+    return_norm = IntrinsicReturnNorm(N, args.gamma)  # Eq. 3.6, with --int-reward-norm
+    episodic = EpisodicScale(N, args.episodic_scaling)
+    adaptive = AdaptiveBeta(args.beta, N, args.adaptive_window)
+    env_betas = ngu_betas(args.beta, N, args.beta_decay_smoothness) if ngu else None
+    # The network sees beta_i / beta in [0, 1], so its input scale does not depend on beta.
+    ngu_input = None
+    if ngu:
+        ngu_input = torch.as_tensor(env_betas / max(args.beta, 1e-12), device=device).unsqueeze(1)
+
+    run = Run(args, run_dir, ckpt, agent=agent, optimizer=optimizer, dynamics=dynamics,
+              im_optimizer=im_optimizer, return_norm=return_norm, adaptive=adaptive)
+    global_step, update = run.global_step, run.update
+    num_updates = args.total_timesteps // batch_size
+
+    # Rollout storage: observations stay uint8 until the update.
+    obs_buf = np.zeros((T, N) + obs_shape, dtype=np.uint8)
+    actions_buf = np.zeros((T, N), dtype=np.int64)
+    logprobs_buf = np.zeros((T, N), dtype=np.float32)
+    values_buf = np.zeros((T, N), dtype=np.float32)
+    r_ext_buf = np.zeros((T, N), dtype=np.float32)
+    next_obs_buf = np.zeros((T, N) + obs_shape, dtype=np.uint8)  # the real s' (final obs at episode ends)
+    scale_buf = np.zeros((T, N), dtype=np.float32)  # the episodic factor of each bonus
+    dones_buf = np.zeros((T, N), dtype=np.float32)
+    trunc_value_buf = np.zeros((T, N), dtype=np.float32)  # V(real last obs) of truncated steps
+
+    # A resumed run starts new episodes on new levels (episodes in flight are not saved).
+    next_obs, infos = envs.reset(seed=env_seeds(args.seed, N, offset=7919 * update))
+    while update < num_updates and not run.stopped():
+        update += 1
+        if args.anneal_lr:
+            optimizer.param_groups[0]["lr"] = (1.0 - (update - 1.0) / num_updates) * args.learning_rate
+        step0 = global_step
+        trunc_value_buf[:] = 0.0
+
+        # Rollout --------------------------------------------------------------------------------
+        for step in range(T):
+            global_step += N
+            obs_buf[step] = next_obs
+            with torch.inference_mode():
+                logits, value = agent(torch.from_numpy(next_obs).to(device).float(), ngu_input)
+                dist = torch.distributions.Categorical(logits=logits)
+                action = dist.sample()
+                logprobs_buf[step] = dist.log_prob(action).cpu().numpy()
+            values_buf[step] = value.cpu().numpy()
+            actions_buf[step] = action = action.cpu().numpy()
+
+            next_obs, reward, terminated, truncated, infos = envs.step(action)
+            real_next_obs, final_infos, done = split_autoreset(next_obs, terminated, truncated, infos)
+            next_obs_buf[step] = real_next_obs
+            r_ext_buf[step] = reward
+            dones_buf[step] = done
+            # The episodic factor of the real s' (the last observation where an episode ended)
+            if args.count_key == "grid":
+                keys = [fi["state_key"] if fi is not None else infos["state_key"][i]
+                        for i, fi in enumerate(final_infos)]
+            else:
+                keys = [o.tobytes() for o in real_next_obs]
+            scale_buf[step] = episodic(keys, done)
+
+            trunc_only = np.logical_and(truncated, np.logical_not(terminated))
+            if trunc_only.any():
+                idx = np.flatnonzero(trunc_only)
+                with torch.inference_mode():
+                    v = agent.get_value(torch.from_numpy(real_next_obs[idx]).to(device).float(),
+                                        ngu_input[idx] if ngu else None)
+                trunc_value_buf[step, idx] = v.cpu().numpy()
+            run.episodes_ended(final_infos, global_step)
+
+        # Intrinsic reward of the whole rollout -------------------------------------------------
+        obs_t = torch.from_numpy(obs_buf.reshape((batch_size,) + obs_shape)).to(device).float()
+        next_obs_t = torch.from_numpy(next_obs_buf.reshape((batch_size,) + obs_shape)).to(device).float()
+        actions_t = torch.from_numpy(actions_buf.reshape(-1)).to(device)
+        # RIDE: ||phi(s') - phi(s)|| of the rollout, by the dynamics as they are before their update
+        with torch.inference_mode():
+            r_raw = ride_bonus(dynamics, obs_t, next_obs_t, actions_t).cpu().numpy().reshape(T, N)
+        r_int_buf = r_raw * scale_buf
+        if args.int_reward_norm:
+            r_int_buf = return_norm(r_int_buf)
+        r_int_buf = r_int_buf.astype(np.float32)
+
+        # Intrinsic coefficient beta and combined reward ---------------------------------------
+        beta = rollout_beta(args, adaptive, env_betas, r_int_buf, step0)
+        rewards = combine_rewards(r_ext_buf, r_int_buf, beta, args.divide_by_one_plus_beta)
+
+        # Advantages ----------------------------------------------------------------------------
+        with torch.inference_mode():
+            next_value = agent.get_value(torch.from_numpy(next_obs).to(device).float(), ngu_input)
+        next_value = next_value.cpu().numpy()
+        advantages, returns = compute_gae(rewards, values_buf, dones_buf, trunc_value_buf,
+                                          next_value, args.gamma, args.gae_lambda)
+
+        # PPO update ----------------------------------------------------------------------------
+        b = {
+            "obs": obs_t,
+            "actions": actions_t,
+            "logprobs": torch.from_numpy(logprobs_buf.reshape(-1)).to(device),
+            "advantages": torch.from_numpy(advantages.reshape(-1)).to(device),
+            "returns": torch.from_numpy(returns.reshape(-1)).to(device),
+            "values": torch.from_numpy(values_buf.reshape(-1)).to(device),
+            "extra": ngu_input.repeat(T, 1) if ngu else None,
+        }
+        stats = ppo_update(agent, optimizer, args, b, device)
+        for _ in range(args.im_epochs):  # the forward and inverse models on this rollout
+            im_stats = dynamics_update(dynamics, im_optimizer, args, obs_t, next_obs_t, actions_t)
+
+        # Logging ------------------------------------------------------------------------------
+        run.log(global_step, update, num_updates, {
+            "update": update,
+            **run.episode_metrics(),
+            "charts/learning_rate": optimizer.param_groups[0]["lr"],
+            "charts/intrinsic_reward": float(r_int_buf.mean()),
+            "charts/intrinsic_reward_raw": float(r_raw.mean()),
+            "charts/extrinsic_reward": float(r_ext_buf.mean()),
+            "charts/beta": float(beta.mean()),
+            **stats,
+            **im_stats,
+            "losses/explained_variance": explained_variance(values_buf.reshape(-1), returns.reshape(-1)),
+        })
+    envs.close()
+
+    def policy(obs):  # evaluation plays the exploitative NGU beta, 0
+        return agent(obs, torch.zeros(obs.shape[0], 1, device=device) if ngu else None)[0]
+
+    return run.finish(policy, device)
+
+
+# ===== Run management (skip on first reading): envs, checks, checkpoints, signals, logging, evaluation
+def check_args(args):
+    check_common_args(args)
+    if args.beta_decay_smoothness <= 0:
+        raise ConfigError(f"--beta-decay-smoothness must be positive, got {args.beta_decay_smoothness}")
+    if args.adaptive_window < 0:
+        raise ConfigError(f"--adaptive-window must not be negative, got {args.adaptive_window}")
+    if args.beta_schedule == "ngu" and args.num_envs < 2:
+        raise ConfigError("--beta-schedule ngu needs at least 2 envs (one per beta)")
+    for name in ("im_learning_rate", "im_max_grad_norm"):
+        if not getattr(args, name) > 0:
+            raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    if args.im_epochs <= 0:
+        raise ConfigError(f"--im-epochs must be positive, got {args.im_epochs}")
+    for name in ("forward_coef", "inverse_coef"):
+        if getattr(args, name) < 0:
+            raise ConfigError(f"--{name.replace('_', '-')} must not be negative, got {getattr(args, name)}")
+
+
+# [shared:run] -------------------------------------------------------------------------------
+# Identical in every MiniGrid script of this repo.
+THESIS_MULTIROOM = {  # layouts the thesis uses that minigrid does not register: id -> (rooms, size)
+    "MiniGrid-MultiRoom-N7-S4-v0": (7, 4), "MiniGrid-MultiRoom-N10-S4-v0": (10, 4),
+    "MiniGrid-MultiRoom-N7-S8-v0": (7, 8), "MiniGrid-MultiRoom-N12-S10-v0": (12, 10),
+}
+OPTIMAL_RETURNS = {  # median return of an optimal policy over levels (thesis Sec. 4.3.1, ch. 5)
+    "MiniGrid-MultiRoom-N7-S4-v0": 0.77, "MiniGrid-MultiRoom-N10-S4-v0": 0.76,
+    "MiniGrid-MultiRoom-N7-S8-v0": 0.65, "MiniGrid-KeyCorridorS3R3-v0": 0.9,
+    "MiniGrid-KeyCorridorS4R3-v0": 0.9, "MiniGrid-ObstructedMaze-2Dlh-v0": 0.95,
+}
+
+
+class FullStateKey(gym.Wrapper):
+    """Adds info["state_key"] (--count-key grid): the full grid, the agent's position and
+    direction and the carried object, as bytes."""
+
+    def _key(self):
+        env = self.env.unwrapped
+        carrying = env.carrying.encode() if env.carrying is not None else (0, 0, 0)
+        pose = np.array([*env.agent_pos, env.agent_dir, *carrying], np.uint8)
+        return env.grid.encode().tobytes() + pose.tobytes()
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        info["state_key"] = self._key()
+        return obs, info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        info["state_key"] = self._key()
+        return obs, reward, terminated, truncated, info
+
+
+class ConfigError(Exception):
+    """Bad input, reported as one line before any env or network is built."""
+
+
+def main(argv=None):
+    args = tyro.cli(Args, args=argv)
+    try:
+        check_args(args)
+        return train(args)
+    except ConfigError as e:
+        print(f"{os.path.basename(sys.argv[0])}: error: {e}", file=sys.stderr)
+        sys.exit(2)
+
+
+def check_common_args(args):
+    for env_id, (rooms, size) in THESIS_MULTIROOM.items():
+        if env_id not in gym.registry:
+            gym.register(env_id, entry_point="minigrid.envs:MultiRoomEnv",
+                         kwargs={"minNumRooms": rooms, "maxNumRooms": rooms, "maxRoomSize": size})
+    if args.env_id not in gym.registry:
+        close = difflib.get_close_matches(args.env_id, [i for i in gym.registry if i.startswith("MiniGrid-")])
+        hint = f"; did you mean {', '.join(close)}?" if close else ""
+        raise ConfigError(f"unknown env id '{args.env_id}'{hint}")
+    if not str(gym.registry[args.env_id].entry_point).startswith("minigrid"):
+        raise ConfigError(f"'{args.env_id}' is not a MiniGrid env; this script needs the 7x7x3 MiniGrid view")
+    for name in ("num_envs", "num_steps", "minibatch_size", "update_epochs", "total_timesteps",
+                 "checkpoint_interval", "learning_rate", "adam_eps", "progress_interval"):
+        if not getattr(args, name) > 0:
+            raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    for name in ("ent_coef", "vf_coef", "clip_coef", "max_grad_norm", "beta", "eval_episodes",
+                 "torch_threads"):
+        if getattr(args, name) < 0:
+            raise ConfigError(f"--{name.replace('_', '-')} must not be negative, got {getattr(args, name)}")
+    for name in ("gamma", "gae_lambda"):
+        if not 0.0 <= getattr(args, name) <= 1.0:
+            raise ConfigError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
+    for name in ("target_kl", "optimal_return"):
+        if getattr(args, name) is not None and getattr(args, name) <= 0:
+            raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    batch_size = args.num_envs * args.num_steps
+    if batch_size % args.minibatch_size != 0:
+        raise ConfigError(f"num_envs * num_steps = {batch_size} is not divisible by "
+                          f"--minibatch-size {args.minibatch_size}")
+    if args.total_timesteps < batch_size:
+        raise ConfigError(f"--total-timesteps {args.total_timesteps} is smaller than one batch "
+                          f"(num_envs * num_steps = {batch_size})")
+    if args.resume is not None and not os.path.isfile(args.resume):
+        raise ConfigError(f"--resume: no checkpoint file at '{args.resume}'")
+    if args.capture_video:
+        try:
+            import moviepy  # noqa: F401  (RecordVideo needs it to write the files)
+        except ImportError:
+            raise ConfigError("--capture-video needs the optional package moviepy: "
+                              "pip install moviepy") from None
+    if args.track:
+        try:
+            import wandb  # noqa: F401
+        except ImportError:
+            raise ConfigError("--track needs wandb: pip install wandb") from None
+
+
+def _replace(args, **changes):
+    return type(args)(**{**asdict(args), **changes})
+
+
+def open_run(args, resume_keys):
+    """The run's folder (new, or the checkpoint's with --resume) and the checkpoint (or None)."""
+    ckpt = load_checkpoint(args.resume) if args.resume else None
+    if ckpt is not None:
+        for key in ("env_id", "num_envs", "num_steps") + tuple(resume_keys):
+            if ckpt["args"][key] != getattr(args, key):
+                raise ConfigError(f"--resume: the checkpoint has {key}={ckpt['args'][key]!r}, "
+                                  f"this run {getattr(args, key)!r}")
+        run_dir = os.path.dirname(os.path.abspath(args.resume))
+    else:
+        run_name = args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+        run_dir = os.path.join("runs", run_name)
+        os.makedirs(run_dir, exist_ok=True)
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+        json.dump(vars(args), f, indent=2)
+    return run_dir, ckpt
+
+
+class Run:
+    """All that the loop hands off. Episode returns and frames to the optimal return (thesis Tables
+    4.2-4.5: the first step whose 100-episode mean reaches it, full windows only); metrics.jsonl
+    (one line per update, the same for the same seed on CPU) and timing.jsonl (wall-clock); wandb;
+    the progress line; checkpoints of `state` (objects with state_dict/load_state_dict, or dicts
+    updated in place) and the RNGs, restored here on --resume; Ctrl-C/SIGTERM stop after the
+    update; at the end evaluation and summary.json."""
+
+    def __init__(self, args, run_dir, ckpt, **state):
+        self.args, self.run_dir, self.state = args, run_dir, state
+        optimal = args.optimal_return
+        self.tracker = OptimalTracker(OPTIMAL_RETURNS.get(args.env_id) if optimal is None else optimal)
+        self.global_step = self.update = 0
+        if ckpt is not None:
+            for name, obj in state.items():
+                obj.load_state_dict(ckpt[name]) if hasattr(obj, "load_state_dict") else obj.update(ckpt[name])
+            self.tracker.load_state_dict(ckpt["tracker"])
+            self.global_step, self.update = ckpt["global_step"], ckpt["update"]
+            random.setstate(ckpt["rng"]["python"])
+            np.random.set_state(ckpt["rng"]["numpy"])
+            torch.set_rng_state(ckpt["rng"]["torch"])
+        mode = "a" if ckpt is not None else "w"
+        self.metrics = open(os.path.join(run_dir, "metrics.jsonl"), mode)
+        self.timing = open(os.path.join(run_dir, "timing.jsonl"), mode)
+        self.wandb = None
+        if args.track:
+            import wandb
+
+            name = os.path.basename(run_dir)
+            self.wandb = wandb.init(project=args.wandb_project_name, entity=args.wandb_entity,
+                                    config=vars(args), name=name, dir=run_dir, resume="allow",
+                                    id=name.replace("/", "_")[-128:])
+        self.stop, self.last_progress = False, 0.0
+        self.old_handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        self.start_step, self.start_time = self.global_step, time.time()
+
+    def _on_signal(self, signum, frame):
+        if self.stop:  # a second Ctrl-C stops at once
+            raise KeyboardInterrupt
+        self.stop = True
+        print(f"signal {signum}: stopping after this update", flush=True)
+
+    def stopped(self):
+        return self.stop
+
+    def episodes_ended(self, final_infos, global_step):
+        for fi in final_infos:
+            if fi is not None and "episode" in fi:
+                self.tracker.add(fi["episode"]["r"], fi["episode"]["l"], global_step)
+
+    def episode_metrics(self):
+        t = self.tracker
+        return {"charts/episodic_return": t.mean_return(), "charts/episodic_length": t.mean_length(),
+                "charts/episodes": t.episodes}
+
+    def sps(self):
+        return (self.global_step - self.start_step) / max(time.time() - self.start_time, 1e-9)
+
+    def write(self, metrics, timing):
+        self.metrics.write(json.dumps({"global_step": self.global_step, **metrics}) + "\n")
+        self.metrics.flush()
+        self.timing.write(json.dumps({"global_step": self.global_step, **timing}) + "\n")
+        self.timing.flush()
+        if self.wandb is not None:
+            self.wandb.log({**metrics, **timing}, step=self.global_step)
+
+    def log(self, global_step, update, num_updates, metrics):
+        self.global_step, self.update = global_step, update
+        sps, total = self.sps(), self.args.total_timesteps
+        self.write(metrics, {"charts/SPS": sps, "time/elapsed_s": time.time() - self.start_time})
+        if update == num_updates or time.time() - self.last_progress >= self.args.progress_interval:
+            self.last_progress = time.time()
+            eta = int((total - global_step) / max(sps, 1e-9))
+            print(f"[{100.0 * global_step / total:5.1f}%] step {global_step:,}/{total:,} | {sps:,.0f} SPS"
+                  f" | ETA {eta // 60}m{eta % 60:02d}s | return {self.tracker.mean_return():.3f}", flush=True)
+        if self.args.save_model and (update % self.args.checkpoint_interval == 0 or update == num_updates):
+            self.checkpoint()
+
+    def checkpoint(self):
+        state = {name: obj.state_dict() if hasattr(obj, "state_dict") else obj
+                 for name, obj in self.state.items()}
+        rng = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+        save_checkpoint(os.path.join(self.run_dir, "checkpoint.pt"), {
+            "args": vars(self.args), "global_step": self.global_step, "update": self.update, **state,
+            "tracker": self.tracker.state_dict(), "rng": rng})
+
+    def finish(self, policy, device, **extra):
+        """After the loop: a checkpoint if interrupted, evaluation, summary.json. Returns the summary."""
+        for s, h in self.old_handlers.items():
+            signal.signal(s, h)
+        if self.stop and not (self.args.save_model and self.update % self.args.checkpoint_interval == 0):
+            self.checkpoint()  # an interrupted run can always be resumed
+        eval_stats = {}
+        if self.args.eval_episodes > 0 and not self.stop:
+            eval_stats = evaluate(policy, self.args, self.run_dir, device, self.args.eval_episodes)
+            self.write(eval_stats, {})
+        args, t = self.args, self.tracker
+        summary = {
+            "run_dir": self.run_dir, "env_id": args.env_id, "seed": args.seed,
+            "global_step": self.global_step, "total_timesteps": args.total_timesteps, "updates": self.update,
+            "episodes": t.episodes, "interrupted": self.stop, "final_episodic_return": t.mean_return(),
+            "optimal_return": t.optimal, "frames_to_optimal": t.frames_to_optimal,
+            "frames_to_95_optimal": t.frames_to_95, **extra,
+            "wall_time_s": time.time() - self.start_time, "SPS": self.sps(), **eval_stats,
+        }
+        with open(os.path.join(self.run_dir, "summary.json"), "w") as f:
+            json.dump(summary, f, indent=2)
+        self.metrics.close()
+        self.timing.close()
+        if self.wandb is not None:
+            for k, v in summary.items():
+                if isinstance(v, (int, float)) or v is None:
+                    self.wandb.summary[k] = v
+            self.wandb.finish()
+        return summary
+
+
 class OptimalTracker:
     """Frames to optimal (thesis Tables 4.2-4.5): the first global step at which the mean
     extrinsic return over the last 100 episodes reaches the optimal return, and 95% of it.
@@ -960,67 +970,36 @@ class OptimalTracker:
             setattr(self, k, deque(v, maxlen=100) if k in ("returns", "lengths") else v)
 
 
-class RunLogger:
-    """metrics.jsonl (one line per update, identical for the same seed on CPU), timing.jsonl
-    (wall-clock figures, which never repeat), optional wandb, and the progress line."""
+def evaluate(policy, args, run_dir, device, n_episodes):
+    """The final (stochastic) policy, logits = policy(obs), on new levels until n_episodes end."""
+    n = min(args.num_envs, n_episodes)
+    envs = make_envs(eval_args(args), run_dir, num_envs=n, capture_video=False)
+    obs, _ = envs.reset(seed=env_seeds(args.seed + 1_000_000, n))
+    returns, lengths = [], []
+    while len(returns) < n_episodes:
+        with torch.inference_mode():
+            logits = policy(torch.as_tensor(obs, device=device).float())
+            action = torch.distributions.Categorical(logits=logits).sample()
+        obs, _, terminated, truncated, infos = envs.step(action.cpu().numpy())
+        for fi in split_autoreset(obs, terminated, truncated, infos)[1]:
+            if fi is not None and "episode" in fi and len(returns) < n_episodes:
+                returns.append(float(fi["episode"]["r"]))
+                lengths.append(int(fi["episode"]["l"]))
+    envs.close()
+    return {"eval/episodic_return": float(np.mean(returns)), "eval/episodic_length": float(np.mean(lengths)),
+            "eval/episodes": len(returns)}
 
-    def __init__(self, args, run_dir, resume):
-        self.args = args
-        mode = "a" if resume else "w"
-        self.metrics = open(os.path.join(run_dir, "metrics.jsonl"), mode)
-        self.timing = open(os.path.join(run_dir, "timing.jsonl"), mode)
-        self.wandb = None
-        if args.track:
-            import wandb
 
-            self.wandb = wandb.init(
-                project=args.wandb_project_name, entity=args.wandb_entity, config=vars(args),
-                name=os.path.basename(run_dir), dir=run_dir, resume="allow",
-                id=os.path.basename(run_dir).replace("/", "_")[-128:],
-            )
-        self.start_time = time.time()
-        self.last_progress = 0.0
-
-    def log(self, global_step, metrics, timing):
-        self.metrics.write(json.dumps({"global_step": global_step, **metrics}) + "\n")
-        self.metrics.flush()
-        self.timing.write(json.dumps({"global_step": global_step, **timing}) + "\n")
-        self.timing.flush()
-        if self.wandb is not None:
-            self.wandb.log({**metrics, **timing}, step=global_step)
-
-    def progress(self, global_step, sps, recent_return, force=False):
-        now = time.time()
-        if not force and now - self.last_progress < self.args.progress_interval:
-            return
-        self.last_progress = now
-        total = self.args.total_timesteps
-        eta = (total - global_step) / sps if sps > 0 else float("inf")
-        eta_s = f"{int(eta // 60)}m{int(eta % 60):02d}s" if math.isfinite(eta) else "?"
-        print(
-            f"[{100.0 * global_step / total:5.1f}%] step {global_step:,}/{total:,} | {sps:,.0f} SPS"
-            f" | ETA {eta_s} | return {recent_return:.3f}",
-            flush=True,
-        )
-
-    def close(self, summary=None):
-        self.metrics.close()
-        self.timing.close()
-        if self.wandb is not None:
-            if summary:
-                for k, v in summary.items():
-                    if isinstance(v, (int, float)) or v is None:
-                        self.wandb.summary[k] = v
-            self.wandb.finish()
+def explained_variance(y_pred, y_true):
+    var_y = np.var(y_true)
+    return float("nan") if var_y == 0 else float(1 - np.var(y_true - y_pred) / var_y)
 
 
 def save_checkpoint(path, state):
-    """Atomic: a crash while writing never leaves a half-written checkpoint behind. Numpy arrays
-    are stored as tensors, so the file loads with torch.load(weights_only=True): tensors,
-    numbers, strings, lists and dicts only, no pickled code (a shared checkpoint runs nothing)."""
-    tmp = path + ".tmp"
-    torch.save(_to_safe(state), tmp)
-    os.replace(tmp, path)
+    """Atomic (a crash never leaves half a file). Numpy arrays are stored as tensors, so the file
+    loads with torch.load(weights_only=True): no pickled code, a shared checkpoint runs nothing."""
+    torch.save(_to_safe(state), path + ".tmp")
+    os.replace(path + ".tmp", path)
 
 
 def load_checkpoint(path):
@@ -1038,318 +1017,18 @@ def _to_safe(x):
         return x.item()
     if isinstance(x, dict):
         return type(x)((k, _to_safe(v)) for k, v in x.items())
-    if isinstance(x, (list, tuple)):
-        return type(x)(_to_safe(v) for v in x)
-    return x
+    return type(x)(_to_safe(v) for v in x) if isinstance(x, (list, tuple)) else x
 
 
 def _from_safe(x):
+    if isinstance(x, dict) and set(x) == {"__ndarray__"}:
+        return x["__ndarray__"].numpy()
     if isinstance(x, dict):
-        if set(x) == {"__ndarray__"}:
-            return x["__ndarray__"].numpy()
         return type(x)((k, _from_safe(v)) for k, v in x.items())
-    if isinstance(x, (list, tuple)):
-        return type(x)(_from_safe(v) for v in x)
-    return x
+    return type(x)(_from_safe(v) for v in x) if isinstance(x, (list, tuple)) else x
 
 
-def rng_state():
-    return {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
-
-
-def set_rng_state(state):
-    random.setstate(state["python"])
-    np.random.set_state(state["numpy"])
-    torch.set_rng_state(state["torch"])
-
-
-class StopFlag:
-    """Ctrl-C / SIGTERM set a flag; the loop stops at the end of the update in progress."""
-
-    def __init__(self):
-        self.stop = False
-        self._old = {s: signal.signal(s, self._handler) for s in (signal.SIGINT, signal.SIGTERM)}
-
-    def _handler(self, signum, frame):
-        if self.stop:  # a second Ctrl-C stops at once
-            raise KeyboardInterrupt
-        self.stop = True
-        print(f"signal {signum}: stopping after this update", flush=True)
-
-    def restore(self):
-        for s, h in self._old.items():
-            signal.signal(s, h)
-
-
-def evaluate(agent, args, run_dir, device, extra_fn, n_episodes):
-    """Runs the final (stochastic) policy on new levels until n_episodes have finished."""
-    n = min(args.num_envs, n_episodes)
-    envs = make_envs(_replace(args, num_levels=0), run_dir, num_envs=n, capture_video=False)
-    obs, _ = envs.reset(seed=env_seeds(args.seed + 1_000_000, n))
-    returns, lengths = [], []
-    while len(returns) < n_episodes:
-        with torch.inference_mode():
-            logits, _ = agent(torch.as_tensor(obs, device=device).float(), extra_fn(n))
-            action = torch.distributions.Categorical(logits=logits).sample()
-        obs, _, terminated, truncated, infos = envs.step(action.cpu().numpy())
-        _, final_infos, _ = split_autoreset(obs, terminated, truncated, infos)
-        for fi in final_infos:
-            if fi is not None and "episode" in fi and len(returns) < n_episodes:
-                returns.append(float(fi["episode"]["r"]))
-                lengths.append(int(fi["episode"]["l"]))
-    envs.close()
-    return {"eval/episodic_return": float(np.mean(returns)), "eval/episodic_length": float(np.mean(lengths)),
-            "eval/episodes": len(returns)}
-
-
-# [/shared:logging] --------------------------------------------------------------------------
-
-
-# [shared:im_train] --------------------------------------------------------------------------
-# The training loop, identical in ppo_rnd.py, ppo_ride.py and ppo_icm.py: each script's
-# IntrinsicModule is the only thing that differs.
-def train(args):
-    # Setup ----------------------------------------------------------------------------------
-    ckpt = load_checkpoint(args.resume) if args.resume else None
-    if ckpt is not None:
-        for key in ("env_id", "num_envs", "num_steps", "network", "im_network", "beta_schedule",
-                    "episodic_scaling", "count_key", "num_levels", "int_reward_norm"):
-            if ckpt["args"][key] != getattr(args, key):
-                raise ConfigError(f"--resume: the checkpoint has {key}={ckpt['args'][key]!r}, this run {getattr(args, key)!r}")
-        run_dir = os.path.dirname(os.path.abspath(args.resume))
-    else:
-        run_name = args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-        run_dir = os.path.join("runs", run_name)
-        os.makedirs(run_dir, exist_ok=True)
-    with open(os.path.join(run_dir, "config.json"), "w") as f:
-        json.dump(vars(args), f, indent=2)
-    optimal = args.optimal_return if args.optimal_return is not None else OPTIMAL_RETURNS.get(args.env_id)
-
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    torch.backends.cudnn.deterministic = args.torch_deterministic
-    # During the rollout the env workers need the other cores (their threads spin, and so do
-    # torch's: two spinning pools on 2 cores run 3x slower); the update gets them all.
-    update_threads = args.torch_threads or torch.get_num_threads()
-    rollout_threads = max(1, update_threads - min(args.env_workers, args.num_envs - 1))
-    torch.set_num_threads(rollout_threads)
-    torch.distributions.Distribution.set_default_validate_args(False)  # checks cost ~30% of a forward
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-
-    envs = make_envs(args, run_dir)
-    obs_shape = envs.single_observation_space.shape
-    n_actions = envs.single_action_space.n
-    N, T = args.num_envs, args.num_steps
-    batch_size = N * T
-
-    ngu = args.beta_schedule == "ngu"
-    agent = Agent(obs_shape, n_actions, args.network, extra_inputs=1 if ngu else 0).to(device)
-    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps)
-
-    # Intrinsic motivation state -----------------------------------------------------------------
-    im = IntrinsicModule(obs_shape, n_actions, args).to(device)
-    episodic = EpisodicScale(N, args.episodic_scaling)
-    adaptive = AdaptiveBeta(args.beta, N, args.adaptive_window)
-    env_betas = ngu_betas(args.beta, N, args.beta_decay_smoothness) if ngu else None
-    # The network sees beta_i / beta in [0, 1], so its input scale does not depend on beta.
-    ngu_input = torch.as_tensor(env_betas / max(args.beta, 1e-12), device=device).unsqueeze(1) if ngu else None
-
-    def extra_fn(n):  # the NGU beta fed to the network; evaluation uses the exploitative beta 0
-        return torch.zeros(n, 1, device=device) if ngu else None
-
-    tracker = OptimalTracker(optimal)
-    global_step, update = 0, 0
-    if ckpt is not None:
-        agent.load_state_dict(ckpt["agent"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        im.load_state_dict(ckpt["im"])
-        im.load_extra_state(ckpt["im_extra"])
-        adaptive.load_state_dict(ckpt["adaptive"])
-        tracker.load_state_dict(ckpt["tracker"])
-        global_step, update = ckpt["global_step"], ckpt["update"]
-        set_rng_state(ckpt["rng"])
-    else:
-        im.setup(args, run_dir)
-    num_updates = args.total_timesteps // batch_size
-
-    logger = RunLogger(args, run_dir, resume=ckpt is not None)
-    stopper = StopFlag()
-
-    def checkpoint():
-        save_checkpoint(os.path.join(run_dir, "checkpoint.pt"), {
-            "args": vars(args), "global_step": global_step, "update": update,
-            "agent": agent.state_dict(), "optimizer": optimizer.state_dict(),
-            "im": im.state_dict(), "im_extra": im.extra_state(), "adaptive": adaptive.state_dict(),
-            "tracker": tracker.state_dict(), "rng": rng_state(),
-        })
-
-    # Rollout storage: observations stay uint8 until the update.
-    obs_buf = np.zeros((T, N) + obs_shape, dtype=np.uint8)
-    next_obs_buf = np.zeros((T, N) + obs_shape, dtype=np.uint8)  # the real s' (final obs at episode ends)
-    actions_buf = np.zeros((T, N), dtype=np.int64)
-    logprobs_buf = np.zeros((T, N), dtype=np.float32)
-    values_buf = np.zeros((T, N), dtype=np.float32)
-    r_ext_buf = np.zeros((T, N), dtype=np.float32)
-    scale_buf = np.zeros((T, N), dtype=np.float32)  # the episodic factor of each bonus
-    dones_buf = np.zeros((T, N), dtype=np.float32)
-    trunc_value_buf = np.zeros((T, N), dtype=np.float32)  # V(real last obs) of truncated steps
-
-    # A resumed run starts new episodes on new levels (episodes in flight are not saved).
-    next_obs, infos = envs.reset(seed=env_seeds(args.seed, N, offset=7919 * update))
-    start_step, start_time = global_step, time.time()
-    stopped = False
-
-    while update < num_updates and not stopped:
-        update += 1
-        if args.anneal_lr:
-            optimizer.param_groups[0]["lr"] = (1.0 - (update - 1.0) / num_updates) * args.learning_rate
-        step0 = global_step
-        trunc_value_buf[:] = 0.0
-
-        # Rollout --------------------------------------------------------------------------------
-        for step in range(T):
-            global_step += N
-            obs_buf[step] = next_obs
-            with torch.inference_mode():
-                logits, value = agent(torch.from_numpy(next_obs).to(device).float(), ngu_input)
-                dist = torch.distributions.Categorical(logits=logits)
-                action = dist.sample()
-                logprobs_buf[step] = dist.log_prob(action).cpu().numpy()
-            values_buf[step] = value.cpu().numpy()
-            actions_buf[step] = action = action.cpu().numpy()
-
-            next_obs, reward, terminated, truncated, infos = envs.step(action)
-            real_next_obs, final_infos, done = split_autoreset(next_obs, terminated, truncated, infos)
-            next_obs_buf[step] = real_next_obs
-            r_ext_buf[step] = reward
-            dones_buf[step] = done
-            if args.count_key == "grid":
-                keys = [fi["state_key"] if fi is not None else infos["state_key"][i]
-                        for i, fi in enumerate(final_infos)]
-            else:
-                keys = [o.tobytes() for o in real_next_obs]
-            scale_buf[step] = episodic(keys, done)
-
-            trunc_only = np.logical_and(truncated, np.logical_not(terminated))
-            if trunc_only.any():
-                idx = np.flatnonzero(trunc_only)
-                with torch.inference_mode():
-                    v = agent.get_value(torch.from_numpy(real_next_obs[idx]).to(device).float(),
-                                        ngu_input[idx] if ngu else None)
-                trunc_value_buf[step, idx] = v.cpu().numpy()
-            for fi in final_infos:
-                if fi is not None and "episode" in fi:
-                    tracker.add(fi["episode"]["r"], fi["episode"]["l"], global_step)
-
-        # Intrinsic reward of the whole rollout, by the IM module as it is before its update ----
-        torch.set_num_threads(update_threads)  # the env workers sleep now: use both cores
-        obs_t = torch.from_numpy(obs_buf.reshape((batch_size,) + obs_shape)).to(device).float()
-        next_obs_t = torch.from_numpy(next_obs_buf.reshape((batch_size,) + obs_shape)).to(device).float()
-        actions_t = torch.from_numpy(actions_buf.reshape(-1)).to(device)
-        with torch.inference_mode():
-            r_raw = im.rewards(obs_t, next_obs_t, actions_t).cpu().numpy().reshape(T, N)
-        r_int_buf = im.normalize(r_raw * scale_buf).astype(np.float32)
-
-        # Intrinsic coefficient beta and combined reward ---------------------------------------
-        if args.beta_schedule == "static":
-            beta = np.full((T, N), args.beta, dtype=np.float32)
-        elif args.beta_schedule == "parametric":
-            steps = step0 + N * np.arange(T)
-            b = parametric_beta(steps, args.total_timesteps, args.beta, args.beta / 100.0, args.beta_decay_smoothness)
-            beta = np.repeat(b[:, None], N, axis=1).astype(np.float32)
-        elif args.beta_schedule == "adaptive":
-            beta = np.repeat(adaptive(r_int_buf.sum(axis=0))[None, :], T, axis=0)
-        else:
-            beta = np.repeat(env_betas[None, :], T, axis=0)
-        rewards = combine_rewards(r_ext_buf, r_int_buf, beta, args.divide_by_one_plus_beta)
-
-        # Advantages ----------------------------------------------------------------------------
-        with torch.inference_mode():
-            next_value = agent.get_value(torch.from_numpy(next_obs).to(device).float(), ngu_input).cpu().numpy()
-        advantages, returns = compute_gae(rewards, values_buf, dones_buf, trunc_value_buf,
-                                          next_value, args.gamma, args.gae_lambda)
-
-        # PPO update, then the IM module's update on the same rollout --------------------------
-        b = {
-            "obs": obs_t,
-            "actions": actions_t,
-            "logprobs": torch.from_numpy(logprobs_buf.reshape(-1)).to(device),
-            "advantages": torch.from_numpy(advantages.reshape(-1)).to(device),
-            "returns": torch.from_numpy(returns.reshape(-1)).to(device),
-            "values": torch.from_numpy(values_buf.reshape(-1)).to(device),
-            "extra": ngu_input.repeat(T, 1) if ngu else None,
-        }
-        stats = ppo_update(agent, optimizer, args, b, device)
-        for _ in range(args.im_epochs):
-            im_stats = im.update(obs_t, next_obs_t, actions_t)
-        torch.set_num_threads(rollout_threads)
-
-        # Logging ------------------------------------------------------------------------------
-        sps = (global_step - start_step) / max(time.time() - start_time, 1e-9)
-        metrics = {
-            "update": update,
-            "charts/episodic_return": tracker.mean_return(),
-            "charts/episodic_length": tracker.mean_length(),
-            "charts/episodes": tracker.episodes,
-            "charts/learning_rate": optimizer.param_groups[0]["lr"],
-            "charts/intrinsic_reward": float(r_int_buf.mean()),
-            "charts/intrinsic_reward_raw": float(r_raw.mean()),
-            "charts/extrinsic_reward": float(r_ext_buf.mean()),
-            "charts/beta": float(beta.mean()),
-            **stats,
-            **im_stats,
-            "losses/explained_variance": explained_variance(values_buf.reshape(-1), returns.reshape(-1)),
-        }
-        logger.log(global_step, metrics, {"charts/SPS": sps, "time/elapsed_s": time.time() - logger.start_time})
-        logger.progress(global_step, sps, tracker.mean_return(), force=update == num_updates)
-        stopped = stopper.stop
-        if args.save_model and (update % args.checkpoint_interval == 0 or update == num_updates):
-            checkpoint()
-    stopper.restore()
-    envs.close()
-
-    # End of run ---------------------------------------------------------------------------------
-    if stopped and not (args.save_model and update % args.checkpoint_interval == 0):
-        checkpoint()  # an interrupted run can always be resumed
-    eval_stats = {}
-    if args.eval_episodes > 0 and not stopped:
-        eval_stats = evaluate(agent, args, run_dir, device, extra_fn, args.eval_episodes)
-        logger.log(global_step, eval_stats, {})
-    summary = {
-        "run_dir": run_dir,
-        "env_id": args.env_id,
-        "seed": args.seed,
-        "global_step": global_step,
-        "total_timesteps": args.total_timesteps,
-        "updates": update,
-        "episodes": tracker.episodes,
-        "interrupted": stopped,
-        "final_episodic_return": tracker.mean_return(),
-        "optimal_return": optimal,
-        "frames_to_optimal": tracker.frames_to_optimal,
-        "frames_to_95_optimal": tracker.frames_to_95,
-        "wall_time_s": time.time() - logger.start_time,
-        "SPS": (global_step - start_step) / max(time.time() - start_time, 1e-9),
-        **eval_stats,
-    }
-    with open(os.path.join(run_dir, "summary.json"), "w") as f:
-        json.dump(summary, f, indent=2)
-    logger.close(summary)
-    return summary
-
-
-def main(argv=None):
-    args = tyro.cli(Args, args=argv)
-    try:
-        check_args(args)
-        return train(args)
-    except ConfigError as e:
-        print(f"{os.path.basename(sys.argv[0])}: error: {e}", file=sys.stderr)
-        sys.exit(2)
-
-
-# [/shared:im_train] -------------------------------------------------------------------------
+# [/shared:run] ------------------------------------------------------------------------------
 
 
 if __name__ == "__main__":

@@ -20,8 +20,8 @@ skipped when the grid is launched again; an interrupted one resumes from its che
 writes its summary) once its 100-episode mean return reaches the env's optimal return: a
 frames-to-optimal table needs nothing after that.
 
-With more than one worker, each run gets `--env-workers 0 --torch-threads 1` (unless the grid
-sets them) so that N runs share N cores without oversubscribing them.
+With more than one worker, each run gets `--torch-threads 1` (unless the grid sets it; the
+MiniGrid scripts' default already) so that N runs share N cores without oversubscribing them.
 """
 import argparse
 import ast
@@ -104,11 +104,8 @@ def command(run, grid_name, workers, python=sys.executable, extra=()):
     cmd = [python, os.path.join(ROOT, run.script), "--env-id", run.env_id, "--seed", str(run.seed),
            "--total-timesteps", str(run.budget), "--run-name", run.name(grid_name), "--save-model",
            "--progress-interval", "60", *run.flags, *extra]
-    if workers > 1:
-        if "--env-workers" not in cmd:
-            cmd += ["--env-workers", "0"]
-        if "--torch-threads" not in cmd:
-            cmd += ["--torch-threads", "1"]
+    if workers > 1 and "--torch-threads" not in cmd:
+        cmd += ["--torch-threads", "1"]
     return cmd
 
 

@@ -1,18 +1,24 @@
-"""Throughput of the MiniGrid scripts: raw env stepping vs. training, on this machine.
+"""Throughput of the MiniGrid scripts on this machine, in the three ways a run meets a machine:
 
-    python benchmarks/throughput.py              # 3 repeats of ~200k frames each
-    python benchmarks/throughput.py --quick      # one short repeat (a smoke check)
+    alone    one run, nothing else running
+    pair     two runs at once (two seeds, what a user does): their SPS added up, and / alone
+    pinned   one run restricted to one CPU (`taskset -c 0`, a one-CPU cluster task), and / alone
 
-Raw stepping uses the script's own vector-env setup (16 envs, random actions), both the
-in-process SyncVectorEnv (--env-workers 0) and the default grouped env (--env-workers 1).
-Training runs the script with its defaults as a subprocess and reads its summary.json.
-The machine is noisy: repeats alternate between the measurements and medians are printed.
-Run it on an otherwise idle machine.
+plus raw env stepping (the scripts' SyncVectorEnv, 16 envs, random actions) for reference.
+
+    python benchmarks/throughput.py                         # ppo_counts, 3 repeats of ~200k frames
+    python benchmarks/throughput.py --scripts ppo_counts ppo_bebold --repeats 1
+    python benchmarks/throughput.py --quick                 # one short repeat (a smoke check)
+
+Training runs the script with its defaults as a subprocess and reads its summary.json (SPS over
+the training loop). The machine is noisy: repeats alternate between the measurements and
+medians are printed. Run it on an otherwise idle machine.
 """
 import argparse
 import glob
 import json
 import os
+import shutil
 import statistics
 import subprocess
 import sys
@@ -25,11 +31,11 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MINIGRID_SCRIPTS = sorted(os.path.basename(p)[:-3] for p in glob.glob(os.path.join(ROOT, "ppo_*.py")) if "hetero" not in p)
 
 
-def raw_sps(script, env_id, env_workers, frames):
+def raw_sps(script, env_id, frames):
     sys.path.insert(0, ROOT)
     mod = __import__(script)
-    args = mod._replace(mod.Args(), env_id=env_id, env_workers=env_workers)
-    mod.register_thesis_envs()
+    args = mod._replace(mod.Args(), env_id=env_id)
+    mod.check_common_args(args)  # registers the thesis's MultiRoom layouts
     envs = mod.make_envs(args, tempfile.gettempdir())
     envs.reset(seed=mod.env_seeds(1, args.num_envs))
     rng = np.random.default_rng(0)
@@ -43,38 +49,56 @@ def raw_sps(script, env_id, env_workers, frames):
     return sps
 
 
-def train_sps(script, env_id, frames, extra=()):
+def train_sps(script, env_id, frames, copies=1, pin=False):
+    """SPS of each of `copies` runs started together (seeds 1, 2, ...), optionally on CPU 0 only."""
     with tempfile.TemporaryDirectory() as tmp:
-        cmd = [sys.executable, os.path.join(ROOT, f"{script}.py"), "--env-id", env_id,
-               "--total-timesteps", str(frames), "--run-name", "bench", "--progress-interval", "1e9", *extra]
-        subprocess.run(cmd, cwd=tmp, check=True, stdout=subprocess.DEVNULL)
-        with open(os.path.join(tmp, "runs", "bench", "summary.json")) as f:
-            return json.load(f)["SPS"]
+        procs = []
+        for k in range(copies):
+            cmd = [sys.executable, os.path.join(ROOT, f"{script}.py"), "--env-id", env_id, "--seed", str(k + 1),
+                   "--total-timesteps", str(frames), "--run-name", f"bench{k}", "--progress-interval", "1e9"]
+            if pin:
+                cmd = ["taskset", "-c", "0"] + cmd
+            procs.append(subprocess.Popen(cmd, cwd=tmp, stdout=subprocess.DEVNULL))
+        for p in procs:
+            if p.wait() != 0:
+                raise SystemExit(f"{script} failed (exit {p.returncode})")
+        sps = []
+        for k in range(copies):
+            with open(os.path.join(tmp, "runs", f"bench{k}", "summary.json")) as f:
+                sps.append(json.load(f)["SPS"])
+        return sps
 
 
-def main():
+def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env-id", default="MiniGrid-MultiRoom-N7-S4-v0")
-    p.add_argument("--scripts", nargs="+", default=MINIGRID_SCRIPTS, help="default: every MiniGrid script")
+    p.add_argument("--scripts", nargs="+", default=["ppo_counts"], choices=MINIGRID_SCRIPTS)
     p.add_argument("--frames", type=int, default=204_800)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--quick", action="store_true", help="one repeat of 20,480 frames")
-    a = p.parse_args()
+    a = p.parse_args(argv)
     if a.quick:
         a.frames, a.repeats = 20_480, 1
+    can_pin = shutil.which("taskset") is not None
     results = {}
     for _ in range(a.repeats):
-        results.setdefault("raw, SyncVectorEnv", []).append(raw_sps(a.scripts[0], a.env_id, 0, a.frames))
-        results.setdefault("raw, grouped (default)", []).append(raw_sps(a.scripts[0], a.env_id, 1, a.frames))
+        results.setdefault("raw stepping", []).append(raw_sps(a.scripts[0], a.env_id, a.frames))
         for s in a.scripts:
-            results.setdefault(f"train {s}", []).append(train_sps(s, a.env_id, a.frames))
-    raw = statistics.median(results["raw, SyncVectorEnv"])
+            results.setdefault(f"{s} alone", []).append(train_sps(s, a.env_id, a.frames)[0])
+            results.setdefault(f"{s} pair (sum)", []).append(sum(train_sps(s, a.env_id, a.frames, copies=2)))
+            if can_pin:
+                results.setdefault(f"{s} pinned to 1 CPU", []).append(train_sps(s, a.env_id, a.frames, pin=True)[0])
+    med = {name: statistics.median(v) for name, v in results.items()}
     print(f"{a.env_id}, 16 envs, {a.frames:,} frames x {a.repeats}, {os.cpu_count()} cores")
-    print(f"{'what':28s} {'median SPS':>10s} {'/ raw sync':>10s}   all")
+    print(f"{'what':34s} {'median SPS':>10s} {'/ alone':>8s} {'/ raw':>6s}   all")
     for name, v in results.items():
-        m = statistics.median(v)
-        print(f"{name:28s} {m:10,.0f} {m / raw:10.2f}   {', '.join(f'{x:,.0f}' for x in v)}")
-    return results
+        alone = med.get(f"{name.split(' ')[0]} alone")
+        ratio = f"{med[name] / alone:8.2f}" if alone and not name.endswith("alone") else " " * 8
+        print(f"{name:34s} {med[name]:10,.0f} {ratio} {med[name] / med['raw stepping']:6.2f}   "
+              f"{', '.join(f'{x:,.0f}' for x in v)}")
+    if not can_pin:
+        print("taskset not found: the pinned mode was not measured")
+    return med
 
 
 if __name__ == "__main__":

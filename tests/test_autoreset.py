@@ -36,12 +36,10 @@ def tiny_env_fn(env_id, idx, args, run_dir):
     return lambda: gym.wrappers.RecordEpisodeStatistics(TinyEnv(5, True) if idx % 2 == 0 else TinyEnv(7, False))
 
 
-@pytest.mark.parametrize("workers", [0, 1])
-def test_split_autoreset_gives_real_last_obs(workers, monkeypatch, tmp_path):
+def test_split_autoreset_gives_real_last_obs(monkeypatch, tmp_path):
     monkeypatch.setattr(pc, "make_env", tiny_env_fn)
-    args = pc.Args(num_envs=2, env_workers=workers)
-    envs = pc.make_envs(args, str(tmp_path))
-    assert isinstance(envs, pc.GroupedVectorEnv) == (workers > 0)
+    envs = pc.make_envs(pc.Args(num_envs=2), str(tmp_path))
+    assert isinstance(envs, gym.vector.SyncVectorEnv) and envs.metadata["autoreset_mode"] == gym.vector.AutoresetMode.SAME_STEP
     obs, _ = envs.reset(seed=[0, 1])
     ends = []
     for t in range(1, 15):

@@ -41,8 +41,8 @@ def test_bebold_smoke_run(tmp_path, monkeypatch):
 
 @pytest.mark.parametrize("extra", [
     ["--episodic-scaling", "none", "--network", "default"],
-    ["--beta-schedule", "adaptive", "--count-key", "grid", "--env-workers", "0"],
-    ["--beta-schedule", "ngu", "--num-levels", "3"],
+    ["--episodic-scaling", "ep", "--count-key", "grid"],
+    ["--num-levels", "3", "--network", "default"],
 ])
 def test_bebold_options_run(extra, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
@@ -87,7 +87,7 @@ def test_rapid_ratio_schedule(tmp_path, monkeypatch):
 
 @pytest.mark.parametrize("module", [pb, pr])
 def test_num_levels_reseeds_every_reset_from_k_levels(module, tmp_path):
-    args = module.Args(env_id="MiniGrid-MultiRoom-N7-S4-v0", num_envs=3, num_levels=4, env_workers=1)
+    args = module.Args(env_id="MiniGrid-MultiRoom-N7-S4-v0", num_envs=3, num_levels=4)
     envs = module.make_envs(args, str(tmp_path))
     _, info = envs.reset(seed=module.env_seeds(args.seed, 3))
     seen = set(info["level"].tolist())
@@ -106,7 +106,7 @@ def test_num_levels_reseeds_every_reset_from_k_levels(module, tmp_path):
 
 
 def test_without_num_levels_every_episode_is_a_new_level(tmp_path):
-    args = pr.Args(env_id="MiniGrid-MultiRoom-N7-S4-v0", num_envs=2, env_workers=0)
+    args = pr.Args(env_id="MiniGrid-MultiRoom-N7-S4-v0", num_envs=2)
     envs = pr.make_envs(args, str(tmp_path))
     _, info = envs.reset(seed=pr.env_seeds(1, 2))
     levels = list(info["level"])
@@ -150,7 +150,7 @@ def test_rapid_resume_carries_the_buffer_on(tmp_path, monkeypatch):
     run_main(pr, first + ["--total-timesteps", "512", "--resume", str(path)])
     after = pr.load_checkpoint(path)
     assert after["update"] == 4 and after["buffer"]["next_episode"] > n_episodes
-    assert after["offpolicy_total"] >= ckpt["offpolicy_total"]
+    assert after["totals"]["offpolicy"] >= ckpt["totals"]["offpolicy"] > 0
     assert run_main(pr, first + ["--total-timesteps", "768", "--resume", str(path), "--im", "counts"]) == 2
 
 
@@ -179,7 +179,7 @@ def test_default_minibatch_and_learning_rate(module):
 @pytest.mark.parametrize("extra", [
     ["--im", "none"],
     ["--im", "counts", "--w0", "0", "--w2", "0.01"],
-    ["--im", "counts-first", "--beta-schedule", "adaptive", "--count-key", "grid", "--env-workers", "0"],
+    ["--im", "counts-first", "--count-key", "grid", "--num-levels", "2"],
 ])
 def test_rapid_options_run(extra, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)

@@ -14,10 +14,15 @@ def test_throughput_quick(tmp_path):
                          cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr
     assert f"{os.cpu_count()} cores" in out.stdout
-    scripts = ["ppo_bebold", "ppo_counts", "ppo_icm", "ppo_rapid_bebold", "ppo_ride", "ppo_rnd"]
-    for name in ["raw, SyncVectorEnv", "raw, grouped (default)"] + [f"train {s}" for s in scripts]:
-        m = re.search(re.escape(name) + r"\s+([\d,]+)\s+([\d.]+)", out.stdout)
+    rows = {}
+    for name in ["raw stepping", "ppo_counts alone", "ppo_counts pair (sum)", "ppo_counts pinned to 1 CPU"]:
+        m = re.search(re.escape(name) + r"\s+([\d,]+)\s+([\d.]*)\s*([\d.]+)", out.stdout)
         assert m and float(m.group(1).replace(",", "")) > 0, out.stdout
+        rows[name] = m
+    # the ratios are of the medians printed beside them
+    sps = {k: float(m.group(1).replace(",", "")) for k, m in rows.items()}
+    assert float(rows["ppo_counts pair (sum)"].group(2)) == pytest.approx(
+        sps["ppo_counts pair (sum)"] / sps["ppo_counts alone"], abs=0.006)
 
 
 def test_hetero_throughput_quick(tmp_path):

@@ -80,7 +80,7 @@ def test_smoke_run_writes_config_metrics_and_summary(tmp_path, monkeypatch):
 @pytest.mark.parametrize("extra", [
     ["--beta-schedule", "parametric", "--network", "lightweight"],
     ["--beta-schedule", "adaptive", "--adaptive-window", "2", "--episodic-scaling", "ep"],
-    ["--beta-schedule", "ngu", "--episodic-scaling", "first", "--count-key", "grid", "--env-workers", "0"],
+    ["--beta-schedule", "ngu", "--episodic-scaling", "first", "--count-key", "grid"],
     ["--anneal-lr", "--norm-adv", "--clip-vloss", "--target-kl", "0.01", "--divide-by-one-plus-beta"],
 ])
 def test_options_run(extra, tmp_path, monkeypatch):

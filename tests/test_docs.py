@@ -9,7 +9,8 @@ import pytest
 from conftest import ROOT
 
 DOCS = os.path.join(ROOT, "docs")
-PAGES = sorted(p for p in os.listdir(DOCS) if p.endswith(".md"))
+PAGES = sorted(p for p in os.listdir(DOCS)  # a script's page; docs/results.md is the run log
+               if p.endswith(".md") and os.path.exists(os.path.join(ROOT, f"ppo_{p[:-3]}.py")))
 
 
 def test_every_script_has_a_page():

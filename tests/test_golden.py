@@ -19,7 +19,7 @@ sys.path.insert(0, HERE)
 from conftest import run_main  # noqa: E402
 
 SMALL = ["--num-envs", "4", "--num-steps", "32", "--total-timesteps", "512", "--minibatch-size", "64",
-         "--seed", "3", "--env-workers", "0", "--torch-threads", "1", "--progress-interval", "1000"]
+         "--seed", "3", "--torch-threads", "1", "--progress-interval", "1000"]  # recorded with --env-workers 0
 EMPTY = ["--env", "MiniGrid-Empty-5x5-v0"]  # short episodes: RAPID's buffer fills and BC runs
 HETERO = ["--num-steps", "8", "--total-timesteps", "32", "--num-envs-per-agent", "2", "--obs-norm-init-steps", "4",
           "--torch-threads", "1", "--progress-interval", "1000", "--no-save-images", "--seed", "3"]
@@ -43,8 +43,8 @@ GOLDEN = {
     "ride_lightweight_raw": ("ppo_ride", SMALL + ["--im-network", "lightweight", "--no-int-reward-norm",
                                                   "--episodic-scaling", "first"]),
     "icm_defaults": ("ppo_icm", SMALL),
-    "icm_normalised_adaptive": ("ppo_icm", SMALL + ["--int-reward-norm", "--beta-schedule", "adaptive",
-                                                    "--network", "lightweight"]),
+    "icm_normalised_lightweight": ("ppo_icm", SMALL + ["--int-reward-norm", "--network", "lightweight",
+                                                       "--episodic-scaling", "first"]),
     "hetero_defaults": ("ppo_hetero_centralized", HETERO),
     "hetero_rnd_setup1": ("ppo_hetero_centralized", HETERO + ["--config", "IC_CC", "--setup", "1",
                                                               "--curiosity-type", "rnd"]),

@@ -4,7 +4,7 @@ not reach in the same budget. MultiRoom with 3 or 4 rooms of size 4 pays only at
 ends after 20 steps a room, so plain PPO rarely sees a reward.
 
 Measured here (seed 1, one torch thread, the single-process loop, so a run repeats exactly;
-`python ppo_X.py --env ... --total-timesteps ... --seed 1 --env-workers 0 --torch-threads 1`,
+`python ppo_X.py --env ... --total-timesteps ... --seed 1 --torch-threads 1`,
 100-episode mean at the end of the budget, with the bonus / with --beta 0):
   ppo_counts --episodic-scaling ep, MN3S4, 170k frames: 0.53 / 0.01 (0.03 still at 200k)
   ppo_rnd --episodic-scaling first, MN3S4, 120k frames: 0.60 / 0.00 (0.00 still at 250k)
@@ -35,6 +35,6 @@ def multiroom(rooms):
 def test_the_bonus_solves_a_sparse_maze_that_plain_ppo_does_not(module, rooms, frames, extra, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     summary = module.main(["--env", multiroom(rooms), "--total-timesteps", str(frames), "--seed", "1",
-                           "--env-workers", "0", "--torch-threads", "1", "--run-name", "learn",
+                           "--torch-threads", "1", "--run-name", "learn",
                            "--progress-interval", "1000"] + extra)
     assert summary["final_episodic_return"] >= 0.3, summary

@@ -42,7 +42,6 @@ def r(n):
 
 
 def args_for(module, **kw):
-    kw.setdefault("env_workers", 0)
     return module.Args(env_id="MiniGrid-Empty-5x5-v0", num_envs=N, num_steps=T, minibatch_size=2 * T,
                        total_timesteps=U * N * T, run_name="wiring", torch_threads=1, progress_interval=1e6, **kw)
 
@@ -53,7 +52,8 @@ class Spy:
 
     def __init__(self, module, monkeypatch):
         self.gae, self.combine, self.updates = [], [], []
-        real_gae, real_combine, real_update = module.compute_gae, module.combine_rewards, module.ppo_update
+        real_gae, real_update = module.compute_gae, module.ppo_update
+        real_combine = getattr(module, "combine_rewards", None)  # the scripts with beta schedules
 
         def gae(rewards, values, dones, bootstrap, next_value, gamma, gae_lambda):
             self.gae.append({"rewards": np.array(rewards, np.float64), "values": np.array(values)})
@@ -71,7 +71,8 @@ class Spy:
             return real_update(agent, optimizer, args, b, device)
 
         monkeypatch.setattr(module, "compute_gae", gae)
-        monkeypatch.setattr(module, "combine_rewards", combine)
+        if real_combine is not None:
+            monkeypatch.setattr(module, "combine_rewards", combine)
         monkeypatch.setattr(module, "ppo_update", update)
 
     def r_int_of_gae(self, r_ext, beta):
@@ -91,7 +92,8 @@ def values_of(agent, states, extra=None):
     obs = np.stack([view(int(states[t, i]), i + 1) for t in range(steps) for i in range(n)])
     ex = None if extra is None else extra.repeat(steps, 1)
     with torch.no_grad():
-        return agent.get_value(torch.as_tensor(obs).float(), ex).numpy().reshape(steps, n)
+        x = torch.as_tensor(obs).float()
+        return (agent.get_value(x) if ex is None else agent.get_value(x, ex)).numpy().reshape(steps, n)
 
 
 # The PPO batch -------------------------------------------------------------------------------
@@ -113,7 +115,7 @@ def test_the_ppo_batch_is_the_rollout_as_it_happened(module, monkeypatch, tmp_pa
         assert (got[..., 0] == [1, 2]).all() and (got[..., 1] == s[rows]).all(), "b['obs'] is not s_t"
         assert (b["actions"].numpy().reshape(T, N) == actions[rows]).all()
         with torch.no_grad():
-            logits, v = agent(b["obs"], b["extra"])
+            logits, v = agent(b["obs"], b["extra"]) if "extra" in b else agent(b["obs"])
         assert b["values"].numpy() == pytest.approx(v.numpy(), abs=1e-5)
         logp = torch.log_softmax(logits, -1).gather(1, b["actions"][:, None])[:, 0]
         assert b["logprobs"].numpy() == pytest.approx(logp.numpy(), abs=1e-5)
@@ -186,9 +188,9 @@ def test_rapid_ranks_each_episode_with_its_own_transitions_return_and_level(monk
     added = []
     real_add = pr.RankingBuffer.add
 
-    def spy_add(self, obs, actions, ext_return, level=0, extra=0.0):
+    def spy_add(self, obs, actions, ext_return, level=0):
         added.append(([decode(o) for o in obs], [int(a) for a in actions], float(ext_return), int(level)))
-        return real_add(self, obs, actions, ext_return, level, extra)
+        return real_add(self, obs, actions, ext_return, level)
 
     monkeypatch.setattr(pr.RankingBuffer, "add", spy_add)
     pr.train(args_for(pr, im="counts", bc_batch_size=4))
@@ -216,27 +218,44 @@ def test_the_im_module_gets_s_a_and_the_real_next_observation(module, monkeypatc
     scripts = Scripts(module, monkeypatch, [ENV0, ENV1])
     spy = Spy(module, monkeypatch)
     seen = {"rewards": [], "update": [], "keys": []}
-    real_rewards, real_update = module.IntrinsicModule.rewards, module.IntrinsicModule.update
     real_scale = module.EpisodicScale.__call__
 
     def triple(obs, next_obs, actions):
         return ([decode(o) for o in obs], [decode(o) for o in next_obs], actions.tolist())
 
-    def rewards(self, obs, next_obs, actions):
-        out = real_rewards(self, obs, next_obs, actions)
-        seen["rewards"].append(triple(obs, next_obs, actions) + (out.numpy().reshape(T, N),))
-        return out
+    if module is prnd:  # RND sees s' alone: the bonus (under inference mode), then the predictor's steps
+        real_forward = prnd.RND.forward
 
-    def update(self, obs, next_obs, actions):
-        seen["update"].append(triple(obs, next_obs, actions))
-        return real_update(self, obs, next_obs, actions)
+        def forward(self, next_obs):
+            out = real_forward(self, next_obs)
+            rec = (None, [decode(o) for o in next_obs], None)
+            if torch.is_inference_mode_enabled():
+                seen["rewards"].append(rec + (out.numpy().reshape(T, N),))
+            else:
+                seen["update"].append(rec)
+            return out
+
+        monkeypatch.setattr(prnd.RND, "forward", forward)
+    else:  # RIDE and ICM: (s, a, s') to the bonus and to the forward and inverse models
+        name = "ride_bonus" if module is pride else "icm_bonus"
+        real_bonus, real_update = getattr(module, name), module.dynamics_update
+
+        def bonus(dynamics, obs, next_obs, actions):
+            out = real_bonus(dynamics, obs, next_obs, actions)
+            seen["rewards"].append(triple(obs, next_obs, actions) + (out.numpy().reshape(T, N),))
+            return out
+
+        def update(dynamics, optimizer, args, obs, next_obs, actions):
+            seen["update"].append(triple(obs, next_obs, actions))
+            return real_update(dynamics, optimizer, args, obs, next_obs, actions)
+
+        monkeypatch.setattr(module, name, bonus)
+        monkeypatch.setattr(module, "dynamics_update", update)
 
     def scale(self, keys, dones):
         seen["keys"].append(([decode(np.frombuffer(k, np.uint8).reshape(7, 7, 3)) for k in keys], list(dones)))
         return real_scale(self, keys, dones)
 
-    monkeypatch.setattr(module.IntrinsicModule, "rewards", rewards)
-    monkeypatch.setattr(module.IntrinsicModule, "update", update)
     monkeypatch.setattr(module.EpisodicScale, "__call__", scale)
     beta = 0.5
     module.train(args_for(module, beta=beta, episodic_scaling="ep", int_reward_norm=False, im_epochs=2))
@@ -249,6 +268,8 @@ def test_the_im_module_gets_s_a_and_the_real_next_observation(module, monkeypatc
         expected = ([(i + 1, int(s[t, i])) for t in range(u * T, (u + 1) * T) for i in range(N)],
                     [(i + 1, int(s2[t, i])) for t in range(u * T, (u + 1) * T) for i in range(N)],
                     actions[rows].reshape(-1).tolist())
+        if module is prnd:
+            expected = (None, expected[1], None)
         assert seen["rewards"][u][:3] == expected
         assert seen["update"][2 * u] == seen["update"][2 * u + 1] == expected
         # the bonus of s' times the episodic factor of s' (ep: 1/sqrt(N_ep)), then beta
@@ -270,16 +291,20 @@ def known_falling_bonus(module, monkeypatch):
     if module in NEURAL:
         calls = []
 
-        def rewards(self, obs, next_obs, actions):
+        def known(batch):
             u = len(calls)
             calls.append(u)
             return torch.as_tensor(np.concatenate([falling(u * T + t) for t in range(T)]))
 
-        monkeypatch.setattr(module.IntrinsicModule, "rewards", rewards)
-        monkeypatch.setattr(module.IntrinsicModule, "normalize", lambda self, r_int: r_int)
+        if module is prnd:  # the bonus only: the predictor's own loss keeps its gradient
+            real_forward = prnd.RND.forward
+            monkeypatch.setattr(prnd.RND, "forward", lambda self, x: known(x) if torch.is_inference_mode_enabled()
+                                else real_forward(self, x))
+        else:
+            monkeypatch.setattr(module, "ride_bonus", lambda dynamics, obs, next_obs, actions: known(obs))
         monkeypatch.setattr(module.EpisodicScale, "__call__", lambda self, keys, dones: np.ones(len(keys), np.float32))
         return
-    cls = {pc: "CountBonus", pb: "BeBoldBonus", pr: "IntrinsicBonus"}[module]
+    cls = "CountBonus"
     steps = []
 
     def bonus(self, keys, dones, *reset_keys):
@@ -290,14 +315,14 @@ def known_falling_bonus(module, monkeypatch):
 
 
 @pytest.mark.parametrize("schedule", ["ngu", "parametric", "adaptive"])
-@pytest.mark.parametrize("module", MINIGRID, ids=lambda m: m.__name__)
+@pytest.mark.parametrize("module", [pc, prnd, pride], ids=lambda m: m.__name__)  # the scripts of Table 4.2
 def test_beta_is_applied_per_env_and_per_step(module, schedule, monkeypatch, tmp_path):
     monkeypatch.chdir(tmp_path)
     scripts = Scripts(module, monkeypatch, [ENV0, ENV1])
     spy = Spy(module, monkeypatch)
     known_falling_bonus(module, monkeypatch)
     beta = 0.2
-    args = args_for(module, beta=beta, beta_schedule=schedule)
+    args = args_for(module, beta=beta, beta_schedule=schedule, **({"int_reward_norm": False} if module in NEURAL else {}))
     module.train(args)
     r_ext = table(scripts.timelines(U * T), "r")
     G = []

@@ -50,7 +50,7 @@ def tiny_env_fn(period=1000):
 
 def tiny_args(module, **kw):
     return module.Args(env_id="MiniGrid-Empty-5x5-v0", num_envs=2, num_steps=16, minibatch_size=32,
-                       total_timesteps=32, run_name="tiny", env_workers=1, progress_interval=1000.0, **kw)
+                       total_timesteps=32, run_name="tiny", progress_interval=1000.0, **kw)
 
 
 @pytest.mark.parametrize("module", [pc, pb, pr, prnd, pride, picm], ids=lambda m: m.__name__)
@@ -93,14 +93,25 @@ def test_rapid_buffer_gets_each_finished_episode_with_its_level(monkeypatch, tmp
     added = []
     real_add = pr.RankingBuffer.add
 
-    def spy_add(self, obs, actions, ext_return, level=0, extra=0.0):
+    def spy_add(self, obs, actions, ext_return, level=0):
         added.append(([int(o[0, 0, 0]) for o in obs], len(actions), level))
-        return real_add(self, obs, actions, ext_return, level, extra)
+        return real_add(self, obs, actions, ext_return, level)
 
     monkeypatch.setattr(pr.RankingBuffer, "add", spy_add)
     pr.train(tiny_args(pr, bc_batch_size=4))
     # env 0: three episodes of 5 steps, o_t = 0..4; env 1: two of 7, o_t = 0..6
     assert sorted(added) == sorted([([0, 1, 2, 3, 4], 5, 10)] * 3 + [([0, 1, 2, 3, 4, 5, 6], 7, 11)] * 2)
+
+
+def constant_bonus(module, monkeypatch, value):
+    """The method's raw bonus replaced by `value` for every transition."""
+    if module is prnd:
+        real = prnd.RND.forward  # the bonus only (under inference mode); the predictor's loss stays real
+        monkeypatch.setattr(prnd.RND, "forward", lambda self, x: torch.full((x.shape[0],), value)
+                            if torch.is_inference_mode_enabled() else real(self, x))
+    else:
+        name = "ride_bonus" if module is pride else "icm_bonus"
+        monkeypatch.setattr(module, name, lambda dynamics, obs, next_obs, actions: torch.full((obs.shape[0],), value))
 
 
 @pytest.mark.parametrize("module, scaling, expected", [
@@ -112,18 +123,17 @@ def test_rapid_buffer_gets_each_finished_episode_with_its_level(monkeypatch, tmp
 def test_neural_bonus_is_multiplied_by_the_episodic_factor(module, scaling, expected, monkeypatch, tmp_path):
     monkeypatch.setattr(module, "make_env", tiny_env_fn(period=2))
     monkeypatch.chdir(tmp_path)
-    monkeypatch.setattr(module.IntrinsicModule, "rewards", lambda self, o, n, a: torch.full((o.shape[0],), 2.0))
-    monkeypatch.setattr(module.IntrinsicModule, "normalize", lambda self, r: r)
+    constant_bonus(module, monkeypatch, 2.0)
     seen = {}
-    real_combine = module.combine_rewards
+    real_gae = module.compute_gae
 
-    def spy(r_ext, r_int, beta, divide):
-        seen["r_int"] = r_int.copy()
-        return real_combine(r_ext, r_int, beta, divide)
+    def spy(rewards, *rest):  # the tiny envs pay no extrinsic reward: rewards = beta * r_int
+        seen["r_int"] = rewards / module.Args().beta
+        return real_gae(rewards, *rest)
 
-    monkeypatch.setattr(module, "combine_rewards", spy)
+    monkeypatch.setattr(module, "compute_gae", spy)
     extra = {"obs_norm_init_steps": 0} if module is prnd else {}
-    module.train(tiny_args(module, episodic_scaling=scaling, **extra))
+    module.train(tiny_args(module, episodic_scaling=scaling, int_reward_norm=False, **extra))
     r = seen["r_int"][:, 0]  # env 0
     assert r[:5] == pytest.approx(2.0 * np.array(expected))
     assert r[5:10] == pytest.approx(2.0 * np.array(expected))  # the episodic table was cleared

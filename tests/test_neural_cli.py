@@ -50,8 +50,8 @@ def test_default_episodic_scaling_per_method():
 @pytest.mark.parametrize("module, extra", [
     (prnd, ["--im-network", "lightweight", "--network", "lightweight", "--episodic-scaling", "first"]),
     (prnd, ["--no-rnd-obs-norm", "--no-int-reward-norm", "--beta-schedule", "parametric"]),
-    (pride, ["--im-network", "lightweight", "--beta-schedule", "adaptive", "--count-key", "grid", "--env-workers", "0"]),
-    (picm, ["--beta-schedule", "ngu", "--episodic-scaling", "ep", "--im-epochs", "2"]),
+    (pride, ["--im-network", "lightweight", "--beta-schedule", "adaptive", "--count-key", "grid"]),
+    (picm, ["--episodic-scaling", "ep", "--im-epochs", "2", "--count-key", "grid"]),
     (pride, ["--no-int-reward-norm"]),
     (picm, ["--int-reward-norm"]),
 ])
@@ -86,15 +86,15 @@ def test_rnd_resume_carries_the_module_and_its_statistics_on(tmp_path, monkeypat
     run_main(prnd, first + ["--total-timesteps", "256"])
     path = tmp_path / "runs" / "r" / "checkpoint.pt"
     ckpt = prnd.load_checkpoint(path)
-    count_before = ckpt["im_extra"]["obs_rms"]["count"]
+    count_before = ckpt["obs_rms"]["count"]
     assert count_before > 128 * 4  # the random init steps and two rollouts
-    assert len(ckpt["im_extra"]["optimizer"]["state"]) > 0
+    assert len(ckpt["rnd_optimizer"]["state"]) > 0
     run_main(prnd, first + ["--total-timesteps", "512", "--resume", str(path)])
     after = prnd.load_checkpoint(path)
     assert after["update"] == 4
-    assert after["im_extra"]["obs_rms"]["count"] == pytest.approx(count_before + 2 * 128)
-    assert after["im_extra"]["return_norm"]["rms"]["count"] > ckpt["im_extra"]["return_norm"]["rms"]["count"]
-    assert not torch.equal(after["im"]["predictor.net.0.weight"], ckpt["im"]["predictor.net.0.weight"])
+    assert after["obs_rms"]["count"] == pytest.approx(count_before + 2 * 128)
+    assert after["return_norm"]["rms"]["count"] > ckpt["return_norm"]["rms"]["count"]
+    assert not torch.equal(after["rnd"]["predictor.net.0.weight"], ckpt["rnd"]["predictor.net.0.weight"])
     assert run_main(prnd, first + ["--total-timesteps", "768", "--resume", str(path), "--im-network", "lightweight"]) == 2
 
 
@@ -103,7 +103,7 @@ def test_ride_resume_carries_the_bonus_normaliser_and_refuses_a_switch(tmp_path,
     first = SMALL[:-4] + ["--save-model", "--checkpoint-interval", "2", "--run-name", "r", "--progress-interval", "1000"]
     run_main(pride, first + ["--total-timesteps", "256"])
     path = tmp_path / "runs" / "r" / "checkpoint.pt"
-    before = pride.load_checkpoint(path)["im_extra"]["return_norm"]["rms"]["count"]
+    before = pride.load_checkpoint(path)["return_norm"]["rms"]["count"]
     run_main(pride, first + ["--total-timesteps", "512", "--resume", str(path)])
-    assert pride.load_checkpoint(path)["im_extra"]["return_norm"]["rms"]["count"] > before
+    assert pride.load_checkpoint(path)["return_norm"]["rms"]["count"] > before
     assert run_main(pride, first + ["--total-timesteps", "768", "--resume", str(path), "--no-int-reward-norm"]) == 2

@@ -40,30 +40,45 @@ def args_for(module, **kw):
 
 # RND --------------------------------------------------------------------------------------------
 def test_rnd_bonus_is_the_mean_squared_error_over_features():
-    im = prnd.IntrinsicModule(OBS_SHAPE, 7, args_for(prnd, rnd_obs_norm=False))
+    rnd = prnd.RND(OBS_SHAPE, "lightweight", obs_norm=False)
     w_target = np.zeros((2, 147)); w_target[0, 0] = 1.0; w_target[1, 1] = 2.0
     w_pred = np.zeros((2, 147)); w_pred[0, 0] = 3.0
-    im.target, im.predictor = Linear147(w_target), Linear147(w_pred)
+    rnd.target, rnd.predictor = Linear147(w_target), Linear147(w_pred)
     obs = one_hot_obs(0, 1)  # s'_1 lights input 0, s'_2 lights input 1
     obs[1] *= 3.0
     # s'_1: target (1, 0), predictor (3, 0) -> ((3 - 1)^2 + 0) / 2 = 2
     # s'_2: target (0, 6), predictor (0, 0) -> (0 + 6^2) / 2 = 18
-    got = im.rewards(obs, obs, torch.zeros(2, dtype=torch.long))
-    assert got.tolist() == pytest.approx([2.0, 18.0])
+    assert rnd(obs).tolist() == pytest.approx([2.0, 18.0])
+
+
+class Recorder(nn.Module):
+    """Stands in for RND's networks: keeps what it is given, outputs 0."""
+
+    def __init__(self, seen):
+        super().__init__()
+        self.seen = seen
+
+    def forward(self, x):
+        self.seen.append(x.clone())
+        return torch.zeros(x.shape[0], 1)
 
 
 def test_rnd_observation_normalisation_standardises_and_clips():
-    im = prnd.IntrinsicModule(OBS_SHAPE, 7, args_for(prnd))
+    rnd = prnd.RND(OBS_SHAPE, "default", obs_norm=True)
     batch = np.zeros((4,) + OBS_SHAPE)
     batch[:, 0, 0, 0] = [1.0, 3.0, 5.0, 7.0]  # mean 4, var 5
     batch[0, 0, 0, 1] = 100.0  # one outlier: mean 25, var 1875
-    im.obs_rms.update(batch)
-    assert im.obs_rms.mean[0, 0, 0] == pytest.approx(4.0, rel=1e-4)
-    assert im.obs_rms.var[0, 0, 0] == pytest.approx(5.0, rel=1e-4)
+    rnd.obs_rms.update(batch)
+    assert rnd.obs_rms.mean[0, 0, 0] == pytest.approx(4.0, rel=1e-4)
+    assert rnd.obs_rms.var[0, 0, 0] == pytest.approx(5.0, rel=1e-4)
     x = torch.zeros(1, *OBS_SHAPE)
     x[0, 0, 0, 0] = 9.0
     x[0, 0, 0, 1] = 1e6
-    out = im._input(x)
+    seen = []
+    rnd.target, rnd.predictor = Recorder(seen), Recorder(seen)
+    rnd(x)
+    out = seen[0]
+    assert torch.equal(seen[0], seen[1])  # both networks see the same standardised input
     assert out[0, 0, 0, 0].item() == pytest.approx((9.0 - 4.0) / math.sqrt(5.0), rel=1e-3)
     assert out[0, 0, 0, 1].item() == 5.0  # clipped (Eq. 3.7)
     assert out.min().item() >= -5.0
@@ -101,35 +116,36 @@ def test_intrinsic_return_normaliser_carries_over_rollouts():
 
 def test_rnd_predictor_learns_and_target_stays_fixed():
     torch.manual_seed(0)
-    im = prnd.IntrinsicModule(OBS_SHAPE, 7, args_for(prnd, rnd_obs_norm=False, im_learning_rate=1e-3))
-    target_before = [p.clone() for p in im.target.parameters()]
+    rnd = prnd.RND(OBS_SHAPE, "default", obs_norm=False)
+    optimizer = torch.optim.Adam(rnd.predictor.parameters(), lr=1e-3)
+    target_before = [p.clone() for p in rnd.target.parameters()]
     obs = torch.randint(0, 10, (64,) + OBS_SHAPE).float()
-    first = im.update(obs, obs, None)["losses/rnd_loss"]
-    for _ in range(200):
-        last = im.update(obs, obs, None)["losses/rnd_loss"]
-    assert last < 0.2 * first
-    assert all(torch.equal(a, b) for a, b in zip(target_before, im.target.parameters()))
+    # the loop's update: one step of the predictor on the rollout's mean error
+    losses = [prnd.im_step(rnd.predictor, optimizer, rnd(obs).mean(), 0.5) for _ in range(201)]
+    assert losses[-1] < 0.2 * losses[0]
+    assert all(torch.equal(a, b) for a, b in zip(target_before, rnd.target.parameters()))
+    assert not any(p.requires_grad for p in rnd.target.parameters())
 
 
 # RIDE / ICM -------------------------------------------------------------------------------------
 def tiny_dynamics(module):
     """The embedding replaced by phi(o) = (o_0, o_1) and the forward model by a fixed linear map."""
-    im = module.IntrinsicModule(OBS_SHAPE, 3, args_for(module, im_network="lightweight"))
+    dynamics = module.Dynamics(OBS_SHAPE, 3, "lightweight")
     w_phi = np.zeros((2, 147)); w_phi[0, 0] = 1.0; w_phi[1, 1] = 1.0
-    im.dynamics.phi = Linear147(w_phi)
+    dynamics.phi = Linear147(w_phi)
     fwd = nn.Linear(2 + 3, 2, bias=False)
     with torch.no_grad():  # f(phi, a) = phi + (a == 2) * (1, 1)
         fwd.weight.copy_(torch.tensor([[1, 0, 0, 0, 1], [0, 1, 0, 0, 1]], dtype=torch.float32))
-    im.dynamics.forward_model = fwd
-    return im
+    dynamics.forward_model = fwd
+    return dynamics
 
 
 def test_ride_bonus_is_the_embedding_distance():
-    im = tiny_dynamics(pride)
+    dynamics = tiny_dynamics(pride)
     obs = torch.zeros(2, *OBS_SHAPE)
     nxt = torch.zeros(2, *OBS_SHAPE)
     nxt.view(2, -1)[0, 0], nxt.view(2, -1)[0, 1] = 3.0, 4.0  # phi moves by (3, 4)
-    got = im.rewards(obs, nxt, torch.tensor([0, 1]))
+    got = pride.ride_bonus(dynamics, obs, nxt, torch.tensor([0, 1]))
     assert got.tolist() == pytest.approx([5.0, 0.0])
 
 
@@ -148,13 +164,13 @@ def test_first_scaling_and_no_scaling():
 
 
 def test_icm_bonus_is_the_forward_prediction_error():
-    im = tiny_dynamics(picm)
+    dynamics = tiny_dynamics(picm)
     obs = torch.zeros(2, *OBS_SHAPE)
     nxt = torch.zeros(2, *OBS_SHAPE)
     nxt.view(2, -1)[:, 0] = 1.0  # phi(s') = (1, 0) for both
     # a = 2: f = (0, 0) + (1, 1) = (1, 1) -> error (0, 1) -> 1; a = 0: f = (0, 0) -> error 1
     nxt.view(2, -1)[1, 1] = 2.0  # second: phi(s') = (1, 2), f = (0, 0) -> sqrt(5)
-    got = im.rewards(obs, nxt, torch.tensor([2, 0]))
+    got = picm.icm_bonus(dynamics, obs, nxt, torch.tensor([2, 0]))
     assert got.tolist() == pytest.approx([1.0, math.sqrt(5.0)])
 
 
@@ -162,7 +178,7 @@ def test_icm_bonus_is_the_forward_prediction_error():
 def test_forward_and_inverse_losses_by_hand(module):
     """RIDE's losses (and ICM's, the same under the thesis's equal conditions): the forward model's
     squared error over features and batch, the inverse model's cross-entropy, weighted 10 and 0.1."""
-    im = tiny_dynamics(module)
+    dynamics = tiny_dynamics(module)
     obs = torch.zeros(2, *OBS_SHAPE)
     nxt = torch.zeros(2, *OBS_SHAPE)
     nxt.view(2, -1)[0, :2] = torch.tensor([3.0, 4.0])
@@ -173,27 +189,31 @@ def test_forward_and_inverse_losses_by_hand(module):
     inv = nn.Linear(4, 3, bias=False)  # g(phi, phi') = (0, phi'_0, phi'_1): logits (0, 3, 4) and (0, 1, 2)
     with torch.no_grad():
         inv.weight.copy_(torch.tensor([[0.0, 0, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]))
-    im.dynamics.inverse_model = inv
+    dynamics.inverse_model = inv
     # cross-entropy of a = 2 under (0, 3, 4) and of a = 0 under (0, 1, 2)
     inverse = (math.log(1 + math.e ** 3 + math.e ** 4) - 4 + math.log(1 + math.e + math.e ** 2)) / 2
-    f_loss, i_loss = im.dynamics.losses(obs, nxt, acts)
+    f_loss, i_loss = dynamics.losses(obs, nxt, acts)
     assert f_loss.item() == pytest.approx(forward) and i_loss.item() == pytest.approx(inverse, rel=1e-5)
-    stats = im.update(obs, nxt, acts)  # the losses as they were before the step
+    args = module.Args()
+    assert (args.forward_coef, args.inverse_coef) == (10.0, 0.1)
+    optimizer = torch.optim.Adam(dynamics.parameters(), lr=1e-4)
+    stats = module.dynamics_update(dynamics, optimizer, args, obs, nxt, acts)  # the losses before the step
     assert stats["losses/forward_loss"] == pytest.approx(forward)
     assert stats["losses/im_loss"] == pytest.approx(10.0 * forward + 0.1 * inverse, rel=1e-5)
-    assert (im.forward_coef, im.inverse_coef) == (10.0, 0.1)
 
 
 @pytest.mark.parametrize("im_network", ["default", "lightweight"])
 def test_forward_and_inverse_losses_decrease_on_a_fixed_batch(im_network):
     torch.manual_seed(0)
-    im = pride.IntrinsicModule(OBS_SHAPE, 7, args_for(pride, im_network=im_network, im_learning_rate=1e-3))
+    dynamics = pride.Dynamics(OBS_SHAPE, 7, im_network)
+    optimizer = torch.optim.Adam(dynamics.parameters(), lr=1e-3)
+    args = pride.Args()
     obs = torch.randint(0, 10, (64,) + OBS_SHAPE).float()
     nxt = torch.randint(0, 10, (64,) + OBS_SHAPE).float()
     acts = torch.randint(0, 7, (64,))
-    first = im.update(obs, nxt, acts)
+    first = pride.dynamics_update(dynamics, optimizer, args, obs, nxt, acts)
     for _ in range(150):
-        last = im.update(obs, nxt, acts)
+        last = pride.dynamics_update(dynamics, optimizer, args, obs, nxt, acts)
     assert last["losses/forward_loss"] < 0.5 * first["losses/forward_loss"]
     assert last["losses/inverse_loss"] < 0.5 * first["losses/inverse_loss"]
     total = 10.0 * last["losses/forward_loss"] + 0.1 * last["losses/inverse_loss"]
@@ -204,9 +224,9 @@ def test_im_network_choices_have_the_documented_sizes():
     assert pride.Embedding(OBS_SHAPE, "default").out_features == 32
     lw = pride.Embedding(OBS_SHAPE, "lightweight")
     assert lw.out_features == 64 and lw(torch.zeros(2, *OBS_SHAPE)).shape == (2, 64)
-    im = pride.IntrinsicModule(OBS_SHAPE, 7, args_for(pride))
-    assert im.dynamics.forward_model[0].in_features == 32 + 7 and im.dynamics.forward_model[0].out_features == 256
-    assert im.dynamics.inverse_model[0].in_features == 64 and im.dynamics.inverse_model[-1].out_features == 7
+    dynamics = pride.Dynamics(OBS_SHAPE, 7)
+    assert dynamics.forward_model[0].in_features == 32 + 7 and dynamics.forward_model[0].out_features == 256
+    assert dynamics.inverse_model[0].in_features == 64 and dynamics.inverse_model[-1].out_features == 7
 
 
 def test_embedding_scales_the_view_to_unit_range_and_rnd_standardises_instead():
@@ -219,18 +239,16 @@ def test_embedding_scales_the_view_to_unit_range_and_rnd_standardises_instead():
     e.net.register_forward_pre_hook(lambda m, inp: seen.update(x=inp[0].clone()))
     e(x)
     assert torch.equal(seen["x"], torch.ones(1, *OBS_SHAPE))
-    assert prnd.IntrinsicModule(OBS_SHAPE, 7, args_for(prnd)).predictor.scale.tolist() == [1.0, 1.0, 1.0]
-    assert prnd.IntrinsicModule(OBS_SHAPE, 7, args_for(prnd, rnd_obs_norm=False)).target.scale.tolist() == [10.0, 5.0, 2.0]
+    assert prnd.RND(OBS_SHAPE, "default", obs_norm=True).predictor.scale.tolist() == [1.0, 1.0, 1.0]
+    assert prnd.RND(OBS_SHAPE, "default", obs_norm=False).target.scale.tolist() == [10.0, 5.0, 2.0]
 
 
 @pytest.mark.parametrize("module", [pride, picm])
 def test_ride_and_icm_can_normalise_the_bonus_by_the_intrinsic_return(module):
-    r = np.array([[1.0, 2.0], [3.0, 4.0]])
-    off = module.IntrinsicModule(OBS_SHAPE, 7, args_for(module, int_reward_norm=False))
-    assert off.normalize(r) is r  # the thesis's ch. 4 code: no normalisation
     assert module.Args().int_reward_norm == (module is pride)  # on for RIDE (its docstring says why)
-    on = module.IntrinsicModule(OBS_SHAPE, 7, args_for(module, int_reward_norm=True, gamma=0.5))
+    r = np.array([[1.0, 2.0], [3.0, 4.0]])
+    norm = module.IntrinsicReturnNorm(2, gamma=0.5)
     # G runs forward per env: [1, 2], then [0.5 + 3, 1 + 4]; sigma is the std of all four
     sigma = np.std([1.0, 2.0, 3.5, 5.0])
-    assert on.normalize(r) == pytest.approx(r / sigma, rel=1e-4)
-    assert on.extra_state()["return_norm"]["G"].tolist() == [3.5, 5.0]
+    assert norm(r) == pytest.approx(r / sigma, rel=1e-4)
+    assert norm.state_dict()["G"].tolist() == [3.5, 5.0]

@@ -118,5 +118,5 @@ def test_bc_update_lowers_the_cross_entropy_on_the_buffer():
     rng = np.random.default_rng(0)
     buf.add(rng.integers(0, 10, size=(20, 7, 7, 3)), rng.integers(0, 7, size=20), ext_return=1.0)
     buf.rank()
-    losses = [pr.bc_update(agent, opt, buf, 32, 0.5, torch.device("cpu"), ngu=False) for _ in range(100)]
+    losses = [pr.bc_update(agent, opt, buf, 32, 0.5, torch.device("cpu")) for _ in range(100)]
     assert losses[-1] < 0.5 * losses[0]

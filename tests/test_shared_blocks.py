@@ -8,14 +8,18 @@ import pytest
 
 from conftest import ROOT
 
-MINIGRID_BLOCKS = {"env", "checks", "networks", "beta", "ppo", "logging"}
+MINIGRID_BLOCKS = {"env", "networks", "run"}
 SCRIPTS = sorted(glob.glob(os.path.join(ROOT, "ppo_*.py")))
 MINIGRID_SCRIPTS = [s for s in SCRIPTS if "hetero" not in os.path.basename(s)]
-# Blocks shared by a family of scripts, beyond the MiniGrid ones every script has.
+# Blocks shared by a family of scripts, beyond the ones every MiniGrid script has: chapter 4's
+# envs, the NGU beta (only where a thesis experiment runs it), the neural IM parts, chapter 5's levels.
 FAMILY_BLOCKS = {
-    "ppo_rnd.py": {"im", "im_train"},
-    "ppo_ride.py": {"im", "im_train", "dynamics"},
-    "ppo_icm.py": {"im", "im_train", "dynamics"},
+    "ppo_counts.py": {"make_env", "agent_ngu", "beta", "ppo_ngu"},
+    "ppo_rnd.py": {"make_env", "agent_ngu", "beta", "ppo_ngu", "im"},
+    "ppo_ride.py": {"make_env", "agent_ngu", "beta", "ppo_ngu", "im", "dynamics"},
+    "ppo_icm.py": {"make_env", "agent", "ppo", "im", "dynamics"},
+    "ppo_bebold.py": {"levels", "agent", "ppo"},
+    "ppo_rapid_bebold.py": {"levels", "agent", "ppo"},
 }
 
 
@@ -36,8 +40,8 @@ def test_the_template_exists():
 
 @pytest.mark.parametrize("path", MINIGRID_SCRIPTS, ids=os.path.basename)
 def test_minigrid_scripts_have_every_shared_block(path):
-    expected = MINIGRID_BLOCKS | FAMILY_BLOCKS.get(os.path.basename(path), set())
-    assert set(blocks(path)) >= expected
+    expected = MINIGRID_BLOCKS | FAMILY_BLOCKS[os.path.basename(path)]
+    assert set(blocks(path)) == expected
 
 
 @pytest.mark.parametrize("name", sorted(FAMILY_BLOCKS))

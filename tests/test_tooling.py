@@ -40,7 +40,7 @@ def test_runner_runs_a_grid_and_skips_finished_runs(tmp_path, capsys):
         summary = json.loads((run / "summary.json").read_text())
         assert summary["global_step"] == 256 and summary["seed"] == seed
         log = (run / "stdout.log").read_text()
-        assert "--env-workers 0 --torch-threads 1" in log  # two workers share the cores
+        assert "--torch-threads 1" in log  # two workers share the cores
         assert "step 256/256" in log  # the script's own output went to the log
     out = capsys.readouterr().out
     assert out.count(" done tiny/counts/") == 2 and "2 of 2 runs done" in out
