@@ -1,47 +1,31 @@
-"""PPO for two heterogeneous agents with a centralized critic and curiosity on ViZDoom (thesis ch. 3).
+"""PPO for two heterogeneous agents with a centralized critic and curiosity on ViZDoom.
 
-Thesis: A. Andres, "Intrinsic motivation for sample efficiency in RL" (2023), chapter 3
-(Sections 3.3 and 3.4). One file, CleanRL style.
+Thesis: A. Andres, "Intrinsic motivation for sample efficiency in RL" (2023), ch. 3 (Secs. 3.3, 3.4).
+Two agents learn the same modified "My Way Home" map in their own games; the skilled agent has
+one more action: crouch + forward (Setups 1, 2: a low corridor) or USE (Setup 3: a door).
 
-Two agents learn the same modified "My Way Home" map in their own copies of the game. The
-skilled agent has one more action than the non-skilled one: crouch + forward (Setups 1, 2: a
-low corridor) or USE (Setup 3: a door). Both use the same buttons; only the action tables differ.
+    A = A_ext + beta * A_int, beta = 1/3, one GAE per stream (used as it is)           (Eq. 3.2)
+    --critic independent: V_ext(s), V_int(s) per agent
+             centralized: one Q(s, a) over the union of actions, for both agents, and
+                          V_x(s) = sum_{a in A_x} pi_x(a|s) Q(s, a)                       (Eq. 3.3)
+                          L = mean (Q(s_t, a_t) - Q_hat_t)^2, one step per agent's batch  (Eq. 3.4)
+             uvfa:        centralized, fed the agent id and the previous action, LSTM(128)
+                          (Eq. 3.5, Table 3.1)
+    curiosity (--curiosity none|independent|centralized, --curiosity-type counts|rnd):
+      counts r_int = 1/sqrt(N(key)), key the agent's cell after the step in a 30 x 26 grid, or the
+      cell before it and the action (--curiosity-input state-action); rnd ||f(o') - f_t(o')||^2 on
+      the newest frame, standardised and clipped (Eq. 3.7); both divided by sigma(G_int) (Eq. 3.6)
+    --tree-filter (Sec. 3.3.2.2): the skilled agent's steps up to its last one that the
+      non-skilled agent cannot reproduce do not count in the non-skilled view of shared counts
 
-Advantages (Eq. 3.2), one GAE per stream, gamma 0.99 for both, lambda 0.95
-    A = A_ext + beta * A_int,   beta = 1/3      (used as it is; ``--norm-adv`` normalises it)
-Critic (``--critic``)
-    independent : one critic per agent, V_ext(s) and V_int(s)
-    centralized : one critic for both agents with Q(s, a) over the union of actions, and
-                  V_x(s) = sum_{a in A_x} pi_x(a|s) Q(s, a)                        (Eq. 3.3)
-                  L = mean (Q(s_t, a_t) - Q_hat_t)^2                             (Eq. 3.4)
-                  one optimisation step on each agent's batch
-    uvfa        : centralized, conditioned on the agent id and the previous action, with an
-                  LSTM(128) (Eq. 3.5, Table 3.1)
-Curiosity (``--curiosity none|independent|centralized``, ``--curiosity-type counts|rnd``)
-    counts : r_int = 1/sqrt(N(key)); key = the agent's cell in a 30 x 26 grid over the map
-             after the step, or (cell before the step, action) with ``--curiosity-input state-action``
-    rnd    : ||f(o') - f_target(o')||^2 on the newest frame, input standardised and clipped to
-             [-5, 5] (Eq. 3.7)
-    every intrinsic reward is divided by the running std of the intrinsic return (Eq. 3.6).
-    Centralized: one module fed by both agents. ``--tree-filter`` (Sec. 3.3.2.2): experiences of
-    the skilled agent from the start of its episode up to its last step that the non-skilled
-    agent cannot reproduce do not update the non-skilled agent's view of the counts. The oracle
-    reads the game state: Setups 1, 2: the agent stands inside the low section; Setup 3: the
-    door sector's ceiling rises during the step (the agent opened it). To filter from the
-    episode start, the skilled agent's experiences reach the non-skilled view when its episode
-    ends.
+Presets (--config, Table 3.2): PPO, IC_IC, IC_CC, CC_IC, CC_CC_sh, CC_CC_sh_action and
+CC_CC_sh_action_filter (default); a centralized critic is uvfa in Setup 3, centralized in Setups
+1, 2; explicit flags override a preset. Frames: 42x42 grayscale, 4 stacked, action repeat 4;
+reward 1 at the goal; the episode cap is a truncation (bootstrapped), the goal a terminal.
 
-Presets (``--config``, Table 3.2): PPO, IC_IC, IC_CC, CC_IC, CC_CC_sh, CC_CC_sh_action,
-CC_CC_sh_action_filter (default). As in the thesis's two case studies, a centralized critic is
-``uvfa`` in Setup 3 and ``centralized`` in Setups 1 and 2; the thesis's case study 1 (Setups 1,
-2) used RND, ``--curiosity-type rnd``. Explicit flags override a preset.
-
-Environment: the stock my_way_home.wad with a corridor carved in (built on first use into
-``--map-dir``), 42x42 grayscale frames in [0, 1], 4 stacked, action repeat 4, reward 1 at the
-goal and no living reward; the episode cap is a truncation (bootstrapped), the goal a terminal.
-
-Usage:
-    python ppo_hetero_centralized.py --setup 3 --spawn dense
+Usage:  python ppo_hetero_centralized.py --setup 3 --spawn dense
+Docs:   docs/hetero_centralized.md. The maps (built from the stock WAD on first use), checks,
+metrics, checkpoints and logging are in the appendix after the "# =====" line.
 """
 
 import json
@@ -172,207 +156,10 @@ class Args:
     """random steps per env that initialise the RND input statistics"""
 
 
-# Maps ----------------------------------------------------------------------------------------
-STOCK_WAD = os.path.join(os.path.dirname(vizdoom.__file__), "scenarios", "my_way_home.wad")
-STAND_CEILING, LOW_CEILING = 128, 40  # standing needs >= 56 units of headroom, crouched >= 28
-# spawn: (first map spot tid, number of spots) the map's ENTER script draws the start from
-SPAWNS = {"dense": (10, 17), "sparse": (10, 1), "very-sparse": (15, 1)}
-# Corridors: boxes (x0, x1, y0, y1, kind) laid end to end; "open" has the rooms' height, "low"
-# a ceiling that only a crouching agent passes, "door" a door that opens with USE. Only a
-# 64-unit section is low: crouched movement is half speed, and a long low corridor would not
-# be a shortcut.
-CORRIDORS = {
-    # middle-right room -> right room, which are far apart on the normal route
-    1: [(768, 832, -208, -144, "open"), (832, 896, -208, -144, "low"), (896, 960, -208, -144, "open")],
-    # bottom room's east wall -> under the goal alcove, into it through its south wall
-    2: [(544, 736, -480, -416, "open"), (736, 800, -480, -416, "low"), (800, 1056, -480, -416, "open")],
-    3: [(768, 856, -208, -144, "open"), (856, 872, -208, -144, "door"), (872, 960, -208, -144, "open")],
-}
+# Environment ---------------------------------------------------------------------------------------
 MAP_X0, MAP_Y0, CELL = 160.0, -704.0, 32.0  # map bounds x 160..1120, y -704..128: 30 x 26 cells
 GRID = (30, 26)
 GOAL_XY = (1040.0, -352.0)
-
-
-def read_wad(path):
-    """The lumps of a WAD as a list of (name, bytes), in directory order."""
-    data = open(path, "rb").read()
-    count, offset = struct.unpack_from("<4xii", data)
-    lumps = []
-    for i in range(count):
-        pos, size, name = struct.unpack_from("<ii8s", data, offset + 16 * i)
-        lumps.append((name.rstrip(b"\0").decode(), data[pos:pos + size]))
-    return lumps
-
-
-def write_wad(path, lumps):
-    body, directory, pos = b"", b"", 12
-    for name, data in lumps:
-        directory += struct.pack("<ii8s", pos, len(data), name.encode())
-        body += data
-        pos += len(data)
-    tmp = f"{path}.{os.getpid()}.tmp"
-    with open(tmp, "wb") as f:
-        f.write(struct.pack("<4sii", b"PWAD", len(lumps), pos) + body + directory)
-    os.replace(tmp, path)  # parallel runs may build the same map
-
-
-class UdmfMap:
-    """A UDMF TEXTMAP as lists of blocks, each a dict of the raw value strings."""
-
-    KINDS = ("thing", "vertex", "linedef", "sidedef", "sector")
-
-    def __init__(self, text):
-        self.namespace = re.search(r'namespace\s*=\s*"(\w+)"', text).group(1)
-        self.blocks = {kind: [] for kind in self.KINDS}
-        for kind, body in re.findall(r"(\w+)\s*(?://[^\n]*)?\s*\{([^}]*)\}", text):
-            self.blocks[kind].append(dict(re.findall(r"(\w+)\s*=\s*([^;]+?)\s*;", body)))
-        self.vertices, self.lines = self.blocks["vertex"], self.blocks["linedef"]
-        self.sides, self.sectors = self.blocks["sidedef"], self.blocks["sector"]
-
-    def text(self):
-        out = [f'namespace = "{self.namespace}";']
-        for kind in self.KINDS:
-            for i, block in enumerate(self.blocks[kind]):
-                out.append(f"{kind} // {i}\n{{\n" + "".join(f"{k} = {v};\n" for k, v in block.items()) + "}\n")
-        return "\n".join(out) + "\n"
-
-    def xy(self, v):
-        return float(self.vertices[v]["x"]), float(self.vertices[v]["y"])
-
-    def ends(self, line):
-        return self.xy(int(self.lines[line]["v1"])), self.xy(int(self.lines[line]["v2"]))
-
-    def vertex(self, x, y):
-        for i in range(len(self.vertices)):
-            if self.xy(i) == (x, y):
-                return i
-        self.vertices.append({"x": f"{x:.3f}", "y": f"{y:.3f}"})
-        return len(self.vertices) - 1
-
-    def side(self, sector, **textures):
-        self.sides.append({"sector": str(sector), **{k: f'"{v}"' for k, v in textures.items()}})
-        return len(self.sides) - 1
-
-    def split(self, line, x, y):
-        """Split a linedef at (x, y) inside it; the second half gets copies of its sides (a
-        sidedef used by two lines makes the engine crash)."""
-        new = dict(self.lines[line])
-        new["v1"] = self.lines[line]["v2"] = str(self.vertex(x, y))
-        for key in ("sidefront", "sideback"):
-            if key in new:
-                self.sides.append(dict(self.sides[int(new[key])]))
-                new[key] = str(len(self.sides) - 1)
-        self.lines.append(new)
-        return len(self.lines) - 1
-
-
-def on_segment(p, a, b):
-    """Where p lies on the axis-aligned segment a->b (0 at a, 1 at b), or None when off it."""
-    if a[0] == b[0] == p[0] and min(a[1], b[1]) <= p[1] <= max(a[1], b[1]):
-        return (p[1] - a[1]) / (b[1] - a[1])
-    if a[1] == b[1] == p[1] and min(a[0], b[0]) <= p[0] <= max(a[0], b[0]):
-        return (p[0] - a[0]) / (b[0] - a[0])
-    return None
-
-
-def add_corridor(m, boxes, wall="STARTAN2", door="BIGDOOR2"):
-    """Carve axis-aligned boxes (one sector each) into the void around the rooms. A box edge on
-    a room's one-sided wall becomes a two-sided line into that room, an edge shared by two boxes
-    a two-sided line between them, any other edge a new wall. Returns the boxes' sectors."""
-    first = len(m.sectors)
-    for x0, x1, y0, y1, kind in boxes:
-        sector = {**m.sectors[0], "heightceiling": str({"open": STAND_CEILING, "low": LOW_CEILING, "door": 0}[kind])}
-        if kind == "door":
-            sector["id"] = "1"  # the tag that the door lines open
-        m.sectors.append(sector)
-    done = set()
-    for b, (x0, x1, y0, y1, kind) in enumerate(boxes):
-        corners = [(x0, y0), (x1, y0), (x1, y1), (x0, y1)]  # counter-clockwise: box on the left
-        for k in range(4):
-            a, c = corners[k], corners[(k + 1) % 4]
-            cuts = {0.0, 1.0}
-            points = [p for o, (u0, u1, w0, w1, _) in enumerate(boxes) if o != b
-                      for p in ((u0, w0), (u1, w0), (u1, w1), (u0, w1))]
-            points += [p for li, line in enumerate(m.lines) if "sideback" not in line for p in m.ends(li)]
-            cuts |= {t for t in (on_segment(p, a, c) for p in points) if t is not None}
-            cuts = sorted(cuts)
-            for t0, t1 in zip(cuts, cuts[1:]):
-                p = (a[0] + t0 * (c[0] - a[0]), a[1] + t0 * (c[1] - a[1]))
-                q = (a[0] + t1 * (c[0] - a[0]), a[1] + t1 * (c[1] - a[1]))
-                if frozenset((p, q)) not in done:
-                    done.add(frozenset((p, q)))
-                    _place_segment(m, p, q, first + b, boxes, first, kind, wall, door)
-    return list(range(first, len(m.sectors)))
-
-
-def _place_segment(m, p, q, sector, boxes, first, kind, wall, door):
-    """One piece p->q of a box's edge (the box on its left): a portal into a room, a line to the
-    neighbouring box, or a wall. Lines run q->p so that the box is on their front (right) side."""
-    mid = ((p[0] + q[0]) / 2, (p[1] + q[1]) / 2)
-    for li in range(len(m.lines)):  # a room's wall under the piece: cut it down to it, open it
-        if "sideback" in m.lines[li] or on_segment(mid, *m.ends(li)) is None:
-            continue
-        for point in (p, q):
-            if 0 < on_segment(point, *m.ends(li)) < 1:
-                right = m.split(li, *point)
-                if on_segment(mid, *m.ends(right)) is not None:
-                    li = right
-        line = m.lines[li]
-        line.pop("blocking", None)
-        line["twosided"] = "true"
-        room_side = m.sides[int(line["sidefront"])]
-        room_side["texturetop"] = room_side.pop("texturemiddle", f'"{wall}"')
-        line["sideback"] = str(m.side(sector, texturetop=wall))
-        return
-    for other, (x0, x1, y0, y1, other_kind) in enumerate(boxes):
-        if first + other != sector and x0 <= mid[0] <= x1 and y0 <= mid[1] <= y1:
-            front, back = m.side(sector, texturetop=wall), m.side(first + other, texturetop=wall)
-            line = {"v1": str(m.vertex(*q)), "v2": str(m.vertex(*p)), "twosided": "true",
-                    "sidefront": str(front), "sideback": str(back)}
-            if "door" in (kind, other_kind):
-                # Door_Open (11) on the sectors tagged 1, speed 64, from either side; it stays open
-                line.update({"special": "11", "arg0": "1", "arg1": "64", "playeruse": "true", "playeruseback": "true"})
-                m.sides[back if kind == "door" else front]["texturetop"] = f'"{door}"'
-            m.lines.append(line)
-            return
-    m.lines.append({"v1": str(m.vertex(*q)), "v2": str(m.vertex(*p)), "blocking": "true",
-                    "sidefront": str(m.side(sector, texturemiddle=wall))})
-
-
-def patch_spawn(behavior, start, count):
-    """Make the compiled ENTER script draw the start among map spots start..start+count-1. Its
-    "MINI" chunk holds the map's variables: armour_x, armour_tid, map_point_start_id, map_points."""
-    i = behavior.find(b"MINI")
-    if i < 0 or struct.unpack_from("<ii", behavior, i + 16) != (22, 10):
-        raise ValueError("my_way_home.wad's BEHAVIOR lump is not the one this script knows")
-    return behavior[:i + 20] + struct.pack("<ii", start, count) + behavior[i + 28:]
-
-
-def build_map(path, setup, spawn, extra_spot=None):
-    """Write the WAD of a setup and spawn setting. extra_spot = (x, y, tid) adds a map spot (tests)."""
-    lumps = dict(read_wad(STOCK_WAD))
-    m = UdmfMap(lumps["TEXTMAP"].decode())
-    add_corridor(m, CORRIDORS[setup])
-    start, count = SPAWNS[spawn]
-    if extra_spot is not None:
-        x, y, start = extra_spot
-        count = 1
-        m.blocks["thing"].append({"id": str(start), "x": f"{x:.3f}", "y": f"{y:.3f}", "angle": "0", "type": "9001",
-                                  **{k: "true" for k in ("skill1", "skill2", "skill3", "skill4", "skill5", "single")}})
-    # no ZNODES: they would not match the new geometry (the engine then hangs); it rebuilds them
-    write_wad(path, [("MAP01", b""), ("TEXTMAP", m.text().encode()),
-                     ("BEHAVIOR", patch_spawn(lumps["BEHAVIOR"], start, count)),
-                     ("DIALOGUE", lumps["DIALOGUE"]), ("SCRIPTS", lumps["SCRIPTS"]), ("ENDMAP", b"")])
-    return m
-
-
-def map_path(args):
-    folder = args.map_dir or os.path.join(os.path.expanduser("~"), ".cache", "ppo_hetero_centralized")
-    os.makedirs(folder, exist_ok=True)
-    path = os.path.join(folder, f"my_way_home_setup{args.setup}_{args.spawn}.wad")
-    if not os.path.exists(path):
-        build_map(path, args.setup, args.spawn)
-    return path
 
 
 def special_box(setup):
@@ -389,7 +176,6 @@ def cell_of(x, y):
     return (min(max(int((x - MAP_X0) // CELL), 0), GRID[0] - 1), min(max(int((y - MAP_Y0) // CELL), 0), GRID[1] - 1))
 
 
-# Environment -----------------------------------------------------------------------------------
 # The union action table over buttons [MOVE_FORWARD, TURN_RIGHT, TURN_LEFT, CROUCH or USE].
 # Actions 0-3 are both agents'; action 4 (crouch + forward, or USE) is the skilled agent's.
 ACTIONS = [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 0]]
@@ -497,72 +283,6 @@ def env_info(infos, key, i):
     if fin is not None and infos.get("_final_info", np.zeros(i + 1, bool))[i]:
         return fin[key][i]
     return infos[key][i]
-
-
-# Input checks ----------------------------------------------------------------------------------
-class ConfigError(Exception):
-    """Bad input, reported in one line before any heavy work starts."""
-
-
-RESUME_MUST_MATCH = ("setup", "spawn", "critic", "curiosity", "curiosity_type", "curiosity_input", "tree_filter",
-                     "num_envs_per_agent", "num_steps", "rnd_features")
-
-
-def resolve_args(args):
-    """Fill what the preset and the setup decide, then check; raises ConfigError."""
-    critic, curiosity, cur_input, tree = PRESETS[args.config]
-    if critic == "central":
-        critic = "uvfa" if args.setup == 3 else "centralized"
-    args.critic = args.critic or critic
-    args.curiosity = args.curiosity or curiosity
-    args.curiosity_input = args.curiosity_input or cur_input
-    args.tree_filter = tree if args.tree_filter is None else args.tree_filter
-    args.curiosity_type = args.curiosity_type or "counts"
-    if args.max_episode_steps is None:
-        args.max_episode_steps = 2600 if args.setup == 3 else 2100
-    if args.num_envs_per_agent is None:
-        args.num_envs_per_agent = 3 if args.setup == 3 else 1
-    for name in ("num_envs_per_agent", "num_steps", "update_epochs", "max_episode_steps", "frame_skip",
-                 "total_episodes", "learning_rate", "adam_eps", "progress_interval", "checkpoint_interval", "rnd_features",
-                 "map_interval"):
-        if getattr(args, name) <= 0:
-            raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    for name in ("beta", "ent_coef", "clip_coef", "max_grad_norm", "obs_norm_init_steps", "torch_threads"):
-        if getattr(args, name) < 0:
-            raise ConfigError(f"--{name.replace('_', '-')} must not be negative, got {getattr(args, name)}")
-    for name in ("gamma", "gae_lambda"):
-        if not 0.0 <= getattr(args, name) <= 1.0:
-            raise ConfigError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
-    if args.total_timesteps is not None and args.total_timesteps <= 0:
-        raise ConfigError(f"--total-timesteps must be positive, got {args.total_timesteps}")
-    if args.curiosity_off_after_episodes is not None and args.curiosity_off_after_episodes < 0:
-        raise ConfigError(f"--curiosity-off-after-episodes must not be negative, got {args.curiosity_off_after_episodes}")
-    if args.tree_filter and not (args.curiosity == "centralized" and args.curiosity_type == "counts"):
-        raise ConfigError("--tree-filter needs --curiosity centralized --curiosity-type counts "
-                          "(the filter acts on the non-skilled agent's view of shared counts)")
-    if args.curiosity_type == "rnd" and args.curiosity_input == "state-action" and args.curiosity != "none":
-        raise ConfigError("--curiosity-input state-action needs --curiosity-type counts")
-    if args.resume is not None:
-        if not os.path.isfile(args.resume):
-            raise ConfigError(f"--resume: no checkpoint at {args.resume}")
-        saved = load_checkpoint(args.resume)["args"]
-        for name in RESUME_MUST_MATCH:
-            if saved[name] != getattr(args, name):
-                raise ConfigError(f"--resume: the checkpoint has --{name.replace('_', '-')} {saved[name]}, "
-                                  f"this run {getattr(args, name)}; resume with the same setup")
-    if not os.path.exists(STOCK_WAD):
-        raise ConfigError(f"the vizdoom package has no {STOCK_WAD}; reinstall it: pip install vizdoom")
-    if args.capture_video:
-        try:
-            import moviepy  # noqa: F401  (RecordVideo needs it to write the files)
-        except ImportError:
-            raise ConfigError("--capture-video needs the optional package moviepy: pip install moviepy") from None
-    if args.track:
-        try:
-            import wandb  # noqa: F401
-        except ImportError:
-            raise ConfigError("--track needs wandb: pip install wandb") from None
-    return args
 
 
 # Networks --------------------------------------------------------------------------------------
@@ -818,63 +538,7 @@ class RNDCuriosity:
         return loss.item()
 
 
-# Metrics -----------------------------------------------------------------------------------------
-class AgentTracker:
-    """Per agent: success rate and steps to the goal over the last 100 episodes, the skilled
-    agent's success through the shortcut (_OPT), and the episodes to 90% success and to 80%
-    success through the shortcut (Table 3.3)."""
-
-    def __init__(self):
-        self.success, self.opt, self.steps = deque(maxlen=100), deque(maxlen=100), deque(maxlen=100)
-        self.episodes = 0
-        self.episodes_to_90 = self.episodes_to_80_opt = None
-
-    def add(self, success, through_shortcut, length):
-        self.episodes += 1
-        self.success.append(float(success))
-        self.opt.append(float(success and through_shortcut))
-        self.steps.append(length if success else None)  # Table 3.3: over the successes among the last 100
-        if self.episodes_to_90 is None and len(self.success) == 100 and self.success_rate() >= 0.9:
-            self.episodes_to_90 = self.episodes
-        if self.episodes_to_80_opt is None and len(self.opt) == 100 and self.opt_rate() >= 0.8:
-            self.episodes_to_80_opt = self.episodes
-
-    def state_dict(self):
-        return {k: (list(v) if isinstance(v, deque) else v) for k, v in vars(self).items()}
-
-    def load_state_dict(self, state):
-        for k, v in state.items():
-            setattr(self, k, deque(v, maxlen=100) if isinstance(v, list) else v)
-
-    def success_rate(self):
-        return float(np.mean(self.success)) if self.success else float("nan")
-
-    def opt_rate(self):
-        return float(np.mean(self.opt)) if self.opt else float("nan")
-
-    def steps_to_goal(self):
-        lengths = [n for n in self.steps if n is not None]
-        return float(np.mean(lengths)) if lengths else float("nan")
-
-
-class StopFlag:
-    """Ctrl-C / SIGTERM set a flag; the loop stops at the end of the update in progress."""
-
-    def __init__(self):
-        self.stop = False
-        self._old = {s: signal.signal(s, self._handler) for s in (signal.SIGINT, signal.SIGTERM)}
-
-    def _handler(self, signum, frame):
-        if self.stop:
-            raise KeyboardInterrupt
-        self.stop = True
-        print(f"signal {signum}: stopping after this update", flush=True)
-
-    def restore(self):
-        for s, h in self._old.items():
-            signal.signal(s, h)
-
-
+# PPO -------------------------------------------------------------------------------------------
 def gae(rewards, values, next_values, terminals, ends, gamma, lam):
     """GAE over (T, N) arrays. values[t] = V(s_t); next_values[t] = V(s_{t+1}) of the same
     episode (V(real last obs) where it was truncated; ignored where terminal); ends[t] = 1 where
@@ -889,26 +553,100 @@ def gae(rewards, values, next_values, terminals, ends, gamma, lam):
     return adv
 
 
-def save_maps(run_dir, maps, save_images):
-    for name, grid in maps.items():  # one .npy per map, as benchmarks/plots.py heatmaps reads them
-        np.save(os.path.join(run_dir, f"{name}.npy"), grid)
-    if not save_images:
-        return
-    try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        return
-    for name, grid in maps.items():
-        fig, ax = plt.subplots(figsize=(6, 5))
-        im = ax.imshow(np.asarray(grid, dtype=np.float64).T, origin="lower", cmap="coolwarm" if "diff" in name else "viridis")
-        fig.colorbar(im, ax=ax)
-        ax.set_title(name)
-        ax.set_xlabel("x cell (32 units)")
-        ax.set_ylabel("y cell (32 units)")
-        fig.savefig(os.path.join(run_dir, f"{name}.png"), dpi=80)
-        plt.close(fig)
+def critic_values(critic, b, probs, agent_id, state0):
+    """V_ext, V_int (T, N) of a rollout's states for agent `agent_id`: the critic's V, or Eq. 3.3
+    from its Q and the agent's probs (T, N, |A_x|); for uvfa also the LSTM state after each step."""
+    obs = torch.as_tensor(b["obs"])
+    T, N = obs.shape[:2]
+    if critic.kind == "uvfa":
+        states = {}
+        q_ext, q_int, state = critic(obs, torch.as_tensor(b["prev"]), agent_id, torch.as_tensor(b["start"]), state0,
+                                     states=states)
+        return state_values(q_ext, probs), state_values(q_int, probs), states
+    e, i, _ = critic(obs.reshape((T * N,) + obs.shape[2:]))
+    if critic.kind == "independent":
+        return e[:, 0].reshape(T, N), i[:, 0].reshape(T, N), None
+    p = probs.reshape(T * N, -1)
+    return state_values(e, p).reshape(T, N), state_values(i, p).reshape(T, N), None
+
+
+def single_values(critic, actor, obs, prev, agent_id, state):
+    """V_ext, V_int of single states obs (n, 4, 42, 42) that follow the given LSTM state."""
+    probs = torch.softmax(actor(obs), -1)
+    if critic.kind == "uvfa":
+        e, i, _ = critic(obs[None], prev[None], agent_id, (prev[None] < 0).float(), state)
+        return state_values(e[0], probs), state_values(i[0], probs)
+    e, i, _ = critic(obs)
+    if critic.kind == "independent":
+        return e[:, 0], i[:, 0]
+    return state_values(e, probs), state_values(i, probs)
+
+
+def rollout_values(critic, actor, b, last_obs, last_prev, agent_id):
+    """Values of the rollout's states, the values of the states after them (V(real last obs) at
+    truncations, V(s_T) after the last step) and the LSTM state that the next rollout starts from."""
+    T, N = b["act"].shape
+    probs = torch.as_tensor(b["probs"])  # the actor has not changed since the rollout
+    v_ext, v_int, states = critic_values(critic, b, probs, agent_id, b["lstm0"])
+    next_ext, next_int = torch.zeros(T, N), torch.zeros(T, N)
+    next_ext[:-1], next_int[:-1] = v_ext[1:], v_int[1:]
+    end_state = states[T - 1] if states else None
+    e, i = single_values(critic, actor, torch.as_tensor(last_obs), torch.as_tensor(last_prev), agent_id, end_state)
+    next_ext[-1], next_int[-1] = e, i
+    for (t, n), final in b["final_obs"].items():  # truncated: bootstrap from the real last obs
+        state = None
+        if states:  # a truncation at t is followed by a start at t + 1, so the state is kept
+            state = (states[t][0][:, n:n + 1], states[t][1][:, n:n + 1])
+        e, i = single_values(critic, actor, torch.as_tensor(final)[None], torch.as_tensor(b["act"][t, n:n + 1]),
+                             agent_id, state)
+        next_ext[t, n], next_int[t, n] = e[0], i[0]
+    return v_ext.numpy(), v_int.numpy(), next_ext.numpy(), next_int.numpy(), end_state
+
+
+def ppo_update(actor, actor_opt, critic, critic_opt, b, args, agent_id):
+    """PPO on one agent's rollout (one minibatch, as the thesis): the clipped surrogate with an
+    entropy bonus for its actor, and the critic's MSE on both heads, on V (independent) or on
+    Q(s_t, a_t) (Eq. 3.4). uvfa replays the sequences from the rollout's first LSTM state."""
+    T, N = b["act"].shape
+    obs = torch.as_tensor(b["obs"]).reshape(T * N, 4, 42, 42)
+    act = torch.as_tensor(b["act"]).reshape(-1)
+    old_logp = torch.as_tensor(b["logp"]).reshape(-1)
+    adv = torch.as_tensor(b["adv"]).reshape(-1)
+    if args.norm_adv:  # why off: in a batch without a success it would blow beta * A_int up to unit scale
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    ret_ext, ret_int = torch.as_tensor(b["ret_ext"]).reshape(-1), torch.as_tensor(b["ret_int"]).reshape(-1)
+    name = AGENTS[agent_id]
+    for _ in range(args.update_epochs):
+        dist = torch.distributions.Categorical(logits=actor(obs))
+        logp = dist.log_prob(act)
+        ratio = (logp - old_logp).exp()
+        pg_loss = torch.max(-adv * ratio, -adv * ratio.clamp(1 - args.clip_coef, 1 + args.clip_coef)).mean()
+        entropy = dist.entropy().mean()
+        actor_loss = pg_loss - args.ent_coef * entropy
+        actor_opt.zero_grad()
+        actor_loss.backward()
+        nn.utils.clip_grad_norm_(actor.parameters(), args.max_grad_norm)
+        actor_opt.step()
+
+        if critic.kind == "uvfa":
+            e, i, _ = critic(torch.as_tensor(b["obs"]), torch.as_tensor(b["prev"]), agent_id,
+                             torch.as_tensor(b["start"]), b["lstm0"])
+            e, i = e.reshape(T * N, -1), i.reshape(T * N, -1)
+        else:
+            e, i, _ = critic(obs)
+        if critic.kind == "independent":
+            pred_ext, pred_int = e[:, 0], i[:, 0]
+        else:
+            pred_ext, pred_int = e.gather(1, act[:, None])[:, 0], i.gather(1, act[:, None])[:, 0]
+        value_loss = 0.5 * (((pred_ext - ret_ext) ** 2).mean() + ((pred_int - ret_int) ** 2).mean())
+        critic_opt.zero_grad()
+        value_loss.backward()
+        nn.utils.clip_grad_norm_(critic.parameters(), args.max_grad_norm)
+        critic_opt.step()
+    with torch.no_grad():
+        approx_kl = ((ratio - 1) - (logp - old_logp)).mean().item()
+    return {f"{name}/policy_loss": pg_loss.item(), f"{name}/value_loss": value_loss.item(),
+            f"{name}/entropy": entropy.item(), f"{name}/approx_kl": approx_kl}
 
 
 # Training ----------------------------------------------------------------------------------------
@@ -1163,100 +901,350 @@ def train(args):
     return summary
 
 
-def critic_values(critic, b, probs, agent_id, state0):
-    """V_ext, V_int (T, N) of a rollout's states for agent `agent_id`: the critic's V, or Eq. 3.3
-    from its Q and the agent's probs (T, N, |A_x|); for uvfa also the LSTM state after each step."""
-    obs = torch.as_tensor(b["obs"])
-    T, N = obs.shape[:2]
-    if critic.kind == "uvfa":
-        states = {}
-        q_ext, q_int, state = critic(obs, torch.as_tensor(b["prev"]), agent_id, torch.as_tensor(b["start"]), state0,
-                                     states=states)
-        return state_values(q_ext, probs), state_values(q_int, probs), states
-    e, i, _ = critic(obs.reshape((T * N,) + obs.shape[2:]))
-    if critic.kind == "independent":
-        return e[:, 0].reshape(T, N), i[:, 0].reshape(T, N), None
-    p = probs.reshape(T * N, -1)
-    return state_values(e, p).reshape(T, N), state_values(i, p).reshape(T, N), None
+# ===== Run management (skip on first reading): maps, checks, metrics, signals, logging, checkpoints
+# Maps ----------------------------------------------------------------------------------------
+STOCK_WAD = os.path.join(os.path.dirname(vizdoom.__file__), "scenarios", "my_way_home.wad")
+STAND_CEILING, LOW_CEILING = 128, 40  # standing needs >= 56 units of headroom, crouched >= 28
+# spawn: (first map spot tid, number of spots) the map's ENTER script draws the start from
+SPAWNS = {"dense": (10, 17), "sparse": (10, 1), "very-sparse": (15, 1)}
+# Corridors: boxes (x0, x1, y0, y1, kind) laid end to end; "open" has the rooms' height, "low"
+# a ceiling that only a crouching agent passes, "door" a door that opens with USE. Only a
+# 64-unit section is low: crouched movement is half speed, and a long low corridor would not
+# be a shortcut.
+CORRIDORS = {
+    # middle-right room -> right room, which are far apart on the normal route
+    1: [(768, 832, -208, -144, "open"), (832, 896, -208, -144, "low"), (896, 960, -208, -144, "open")],
+    # bottom room's east wall -> under the goal alcove, into it through its south wall
+    2: [(544, 736, -480, -416, "open"), (736, 800, -480, -416, "low"), (800, 1056, -480, -416, "open")],
+    3: [(768, 856, -208, -144, "open"), (856, 872, -208, -144, "door"), (872, 960, -208, -144, "open")],
+}
 
 
-def single_values(critic, actor, obs, prev, agent_id, state):
-    """V_ext, V_int of single states obs (n, 4, 42, 42) that follow the given LSTM state."""
-    probs = torch.softmax(actor(obs), -1)
-    if critic.kind == "uvfa":
-        e, i, _ = critic(obs[None], prev[None], agent_id, (prev[None] < 0).float(), state)
-        return state_values(e[0], probs), state_values(i[0], probs)
-    e, i, _ = critic(obs)
-    if critic.kind == "independent":
-        return e[:, 0], i[:, 0]
-    return state_values(e, probs), state_values(i, probs)
+def read_wad(path):
+    """The lumps of a WAD as a list of (name, bytes), in directory order."""
+    data = open(path, "rb").read()
+    count, offset = struct.unpack_from("<4xii", data)
+    lumps = []
+    for i in range(count):
+        pos, size, name = struct.unpack_from("<ii8s", data, offset + 16 * i)
+        lumps.append((name.rstrip(b"\0").decode(), data[pos:pos + size]))
+    return lumps
 
 
-def rollout_values(critic, actor, b, last_obs, last_prev, agent_id):
-    """Values of the rollout's states, the values of the states after them (V(real last obs) at
-    truncations, V(s_T) after the last step) and the LSTM state that the next rollout starts from."""
-    T, N = b["act"].shape
-    probs = torch.as_tensor(b["probs"])  # the actor has not changed since the rollout
-    v_ext, v_int, states = critic_values(critic, b, probs, agent_id, b["lstm0"])
-    next_ext, next_int = torch.zeros(T, N), torch.zeros(T, N)
-    next_ext[:-1], next_int[:-1] = v_ext[1:], v_int[1:]
-    end_state = states[T - 1] if states else None
-    e, i = single_values(critic, actor, torch.as_tensor(last_obs), torch.as_tensor(last_prev), agent_id, end_state)
-    next_ext[-1], next_int[-1] = e, i
-    for (t, n), final in b["final_obs"].items():  # truncated: bootstrap from the real last obs
-        state = None
-        if states:  # a truncation at t is followed by a start at t + 1, so the state is kept
-            state = (states[t][0][:, n:n + 1], states[t][1][:, n:n + 1])
-        e, i = single_values(critic, actor, torch.as_tensor(final)[None], torch.as_tensor(b["act"][t, n:n + 1]),
-                             agent_id, state)
-        next_ext[t, n], next_int[t, n] = e[0], i[0]
-    return v_ext.numpy(), v_int.numpy(), next_ext.numpy(), next_int.numpy(), end_state
+def write_wad(path, lumps):
+    body, directory, pos = b"", b"", 12
+    for name, data in lumps:
+        directory += struct.pack("<ii8s", pos, len(data), name.encode())
+        body += data
+        pos += len(data)
+    tmp = f"{path}.{os.getpid()}.tmp"
+    with open(tmp, "wb") as f:
+        f.write(struct.pack("<4sii", b"PWAD", len(lumps), pos) + body + directory)
+    os.replace(tmp, path)  # parallel runs may build the same map
 
 
-def ppo_update(actor, actor_opt, critic, critic_opt, b, args, agent_id):
-    """PPO on one agent's rollout (one minibatch, as the thesis): the clipped surrogate with an
-    entropy bonus for its actor, and the critic's MSE on both heads, on V (independent) or on
-    Q(s_t, a_t) (Eq. 3.4). uvfa replays the sequences from the rollout's first LSTM state."""
-    T, N = b["act"].shape
-    obs = torch.as_tensor(b["obs"]).reshape(T * N, 4, 42, 42)
-    act = torch.as_tensor(b["act"]).reshape(-1)
-    old_logp = torch.as_tensor(b["logp"]).reshape(-1)
-    adv = torch.as_tensor(b["adv"]).reshape(-1)
-    if args.norm_adv:  # why off: in a batch without a success it would blow beta * A_int up to unit scale
-        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-    ret_ext, ret_int = torch.as_tensor(b["ret_ext"]).reshape(-1), torch.as_tensor(b["ret_int"]).reshape(-1)
-    name = AGENTS[agent_id]
-    for _ in range(args.update_epochs):
-        dist = torch.distributions.Categorical(logits=actor(obs))
-        logp = dist.log_prob(act)
-        ratio = (logp - old_logp).exp()
-        pg_loss = torch.max(-adv * ratio, -adv * ratio.clamp(1 - args.clip_coef, 1 + args.clip_coef)).mean()
-        entropy = dist.entropy().mean()
-        actor_loss = pg_loss - args.ent_coef * entropy
-        actor_opt.zero_grad()
-        actor_loss.backward()
-        nn.utils.clip_grad_norm_(actor.parameters(), args.max_grad_norm)
-        actor_opt.step()
+class UdmfMap:
+    """A UDMF TEXTMAP as lists of blocks, each a dict of the raw value strings."""
 
-        if critic.kind == "uvfa":
-            e, i, _ = critic(torch.as_tensor(b["obs"]), torch.as_tensor(b["prev"]), agent_id,
-                             torch.as_tensor(b["start"]), b["lstm0"])
-            e, i = e.reshape(T * N, -1), i.reshape(T * N, -1)
-        else:
-            e, i, _ = critic(obs)
-        if critic.kind == "independent":
-            pred_ext, pred_int = e[:, 0], i[:, 0]
-        else:
-            pred_ext, pred_int = e.gather(1, act[:, None])[:, 0], i.gather(1, act[:, None])[:, 0]
-        value_loss = 0.5 * (((pred_ext - ret_ext) ** 2).mean() + ((pred_int - ret_int) ** 2).mean())
-        critic_opt.zero_grad()
-        value_loss.backward()
-        nn.utils.clip_grad_norm_(critic.parameters(), args.max_grad_norm)
-        critic_opt.step()
-    with torch.no_grad():
-        approx_kl = ((ratio - 1) - (logp - old_logp)).mean().item()
-    return {f"{name}/policy_loss": pg_loss.item(), f"{name}/value_loss": value_loss.item(),
-            f"{name}/entropy": entropy.item(), f"{name}/approx_kl": approx_kl}
+    KINDS = ("thing", "vertex", "linedef", "sidedef", "sector")
+
+    def __init__(self, text):
+        self.namespace = re.search(r'namespace\s*=\s*"(\w+)"', text).group(1)
+        self.blocks = {kind: [] for kind in self.KINDS}
+        for kind, body in re.findall(r"(\w+)\s*(?://[^\n]*)?\s*\{([^}]*)\}", text):
+            self.blocks[kind].append(dict(re.findall(r"(\w+)\s*=\s*([^;]+?)\s*;", body)))
+        self.vertices, self.lines = self.blocks["vertex"], self.blocks["linedef"]
+        self.sides, self.sectors = self.blocks["sidedef"], self.blocks["sector"]
+
+    def text(self):
+        out = [f'namespace = "{self.namespace}";']
+        for kind in self.KINDS:
+            for i, block in enumerate(self.blocks[kind]):
+                out.append(f"{kind} // {i}\n{{\n" + "".join(f"{k} = {v};\n" for k, v in block.items()) + "}\n")
+        return "\n".join(out) + "\n"
+
+    def xy(self, v):
+        return float(self.vertices[v]["x"]), float(self.vertices[v]["y"])
+
+    def ends(self, line):
+        return self.xy(int(self.lines[line]["v1"])), self.xy(int(self.lines[line]["v2"]))
+
+    def vertex(self, x, y):
+        for i in range(len(self.vertices)):
+            if self.xy(i) == (x, y):
+                return i
+        self.vertices.append({"x": f"{x:.3f}", "y": f"{y:.3f}"})
+        return len(self.vertices) - 1
+
+    def side(self, sector, **textures):
+        self.sides.append({"sector": str(sector), **{k: f'"{v}"' for k, v in textures.items()}})
+        return len(self.sides) - 1
+
+    def split(self, line, x, y):
+        """Split a linedef at (x, y) inside it; the second half gets copies of its sides (a
+        sidedef used by two lines makes the engine crash)."""
+        new = dict(self.lines[line])
+        new["v1"] = self.lines[line]["v2"] = str(self.vertex(x, y))
+        for key in ("sidefront", "sideback"):
+            if key in new:
+                self.sides.append(dict(self.sides[int(new[key])]))
+                new[key] = str(len(self.sides) - 1)
+        self.lines.append(new)
+        return len(self.lines) - 1
+
+
+def on_segment(p, a, b):
+    """Where p lies on the axis-aligned segment a->b (0 at a, 1 at b), or None when off it."""
+    if a[0] == b[0] == p[0] and min(a[1], b[1]) <= p[1] <= max(a[1], b[1]):
+        return (p[1] - a[1]) / (b[1] - a[1])
+    if a[1] == b[1] == p[1] and min(a[0], b[0]) <= p[0] <= max(a[0], b[0]):
+        return (p[0] - a[0]) / (b[0] - a[0])
+    return None
+
+
+def add_corridor(m, boxes, wall="STARTAN2", door="BIGDOOR2"):
+    """Carve axis-aligned boxes (one sector each) into the void around the rooms. A box edge on
+    a room's one-sided wall becomes a two-sided line into that room, an edge shared by two boxes
+    a two-sided line between them, any other edge a new wall. Returns the boxes' sectors."""
+    first = len(m.sectors)
+    for x0, x1, y0, y1, kind in boxes:
+        sector = {**m.sectors[0], "heightceiling": str({"open": STAND_CEILING, "low": LOW_CEILING, "door": 0}[kind])}
+        if kind == "door":
+            sector["id"] = "1"  # the tag that the door lines open
+        m.sectors.append(sector)
+    done = set()
+    for b, (x0, x1, y0, y1, kind) in enumerate(boxes):
+        corners = [(x0, y0), (x1, y0), (x1, y1), (x0, y1)]  # counter-clockwise: box on the left
+        for k in range(4):
+            a, c = corners[k], corners[(k + 1) % 4]
+            cuts = {0.0, 1.0}
+            points = [p for o, (u0, u1, w0, w1, _) in enumerate(boxes) if o != b
+                      for p in ((u0, w0), (u1, w0), (u1, w1), (u0, w1))]
+            points += [p for li, line in enumerate(m.lines) if "sideback" not in line for p in m.ends(li)]
+            cuts |= {t for t in (on_segment(p, a, c) for p in points) if t is not None}
+            cuts = sorted(cuts)
+            for t0, t1 in zip(cuts, cuts[1:]):
+                p = (a[0] + t0 * (c[0] - a[0]), a[1] + t0 * (c[1] - a[1]))
+                q = (a[0] + t1 * (c[0] - a[0]), a[1] + t1 * (c[1] - a[1]))
+                if frozenset((p, q)) not in done:
+                    done.add(frozenset((p, q)))
+                    _place_segment(m, p, q, first + b, boxes, first, kind, wall, door)
+    return list(range(first, len(m.sectors)))
+
+
+def _place_segment(m, p, q, sector, boxes, first, kind, wall, door):
+    """One piece p->q of a box's edge (the box on its left): a portal into a room, a line to the
+    neighbouring box, or a wall. Lines run q->p so that the box is on their front (right) side."""
+    mid = ((p[0] + q[0]) / 2, (p[1] + q[1]) / 2)
+    for li in range(len(m.lines)):  # a room's wall under the piece: cut it down to it, open it
+        if "sideback" in m.lines[li] or on_segment(mid, *m.ends(li)) is None:
+            continue
+        for point in (p, q):
+            if 0 < on_segment(point, *m.ends(li)) < 1:
+                right = m.split(li, *point)
+                if on_segment(mid, *m.ends(right)) is not None:
+                    li = right
+        line = m.lines[li]
+        line.pop("blocking", None)
+        line["twosided"] = "true"
+        room_side = m.sides[int(line["sidefront"])]
+        room_side["texturetop"] = room_side.pop("texturemiddle", f'"{wall}"')
+        line["sideback"] = str(m.side(sector, texturetop=wall))
+        return
+    for other, (x0, x1, y0, y1, other_kind) in enumerate(boxes):
+        if first + other != sector and x0 <= mid[0] <= x1 and y0 <= mid[1] <= y1:
+            front, back = m.side(sector, texturetop=wall), m.side(first + other, texturetop=wall)
+            line = {"v1": str(m.vertex(*q)), "v2": str(m.vertex(*p)), "twosided": "true",
+                    "sidefront": str(front), "sideback": str(back)}
+            if "door" in (kind, other_kind):
+                # Door_Open (11) on the sectors tagged 1, speed 64, from either side; it stays open
+                line.update({"special": "11", "arg0": "1", "arg1": "64", "playeruse": "true", "playeruseback": "true"})
+                m.sides[back if kind == "door" else front]["texturetop"] = f'"{door}"'
+            m.lines.append(line)
+            return
+    m.lines.append({"v1": str(m.vertex(*q)), "v2": str(m.vertex(*p)), "blocking": "true",
+                    "sidefront": str(m.side(sector, texturemiddle=wall))})
+
+
+def patch_spawn(behavior, start, count):
+    """Make the compiled ENTER script draw the start among map spots start..start+count-1. Its
+    "MINI" chunk holds the map's variables: armour_x, armour_tid, map_point_start_id, map_points."""
+    i = behavior.find(b"MINI")
+    if i < 0 or struct.unpack_from("<ii", behavior, i + 16) != (22, 10):
+        raise ValueError("my_way_home.wad's BEHAVIOR lump is not the one this script knows")
+    return behavior[:i + 20] + struct.pack("<ii", start, count) + behavior[i + 28:]
+
+
+def build_map(path, setup, spawn, extra_spot=None):
+    """Write the WAD of a setup and spawn setting. extra_spot = (x, y, tid) adds a map spot (tests)."""
+    lumps = dict(read_wad(STOCK_WAD))
+    m = UdmfMap(lumps["TEXTMAP"].decode())
+    add_corridor(m, CORRIDORS[setup])
+    start, count = SPAWNS[spawn]
+    if extra_spot is not None:
+        x, y, start = extra_spot
+        count = 1
+        m.blocks["thing"].append({"id": str(start), "x": f"{x:.3f}", "y": f"{y:.3f}", "angle": "0", "type": "9001",
+                                  **{k: "true" for k in ("skill1", "skill2", "skill3", "skill4", "skill5", "single")}})
+    # no ZNODES: they would not match the new geometry (the engine then hangs); it rebuilds them
+    write_wad(path, [("MAP01", b""), ("TEXTMAP", m.text().encode()),
+                     ("BEHAVIOR", patch_spawn(lumps["BEHAVIOR"], start, count)),
+                     ("DIALOGUE", lumps["DIALOGUE"]), ("SCRIPTS", lumps["SCRIPTS"]), ("ENDMAP", b"")])
+    return m
+
+
+def map_path(args):
+    folder = args.map_dir or os.path.join(os.path.expanduser("~"), ".cache", "ppo_hetero_centralized")
+    os.makedirs(folder, exist_ok=True)
+    path = os.path.join(folder, f"my_way_home_setup{args.setup}_{args.spawn}.wad")
+    if not os.path.exists(path):
+        build_map(path, args.setup, args.spawn)
+    return path
+
+
+# Input checks ----------------------------------------------------------------------------------
+class ConfigError(Exception):
+    """Bad input, reported in one line before any heavy work starts."""
+
+
+RESUME_MUST_MATCH = ("setup", "spawn", "critic", "curiosity", "curiosity_type", "curiosity_input", "tree_filter",
+                     "num_envs_per_agent", "num_steps", "rnd_features")
+
+
+def resolve_args(args):
+    """Fill what the preset and the setup decide, then check; raises ConfigError."""
+    critic, curiosity, cur_input, tree = PRESETS[args.config]
+    if critic == "central":
+        critic = "uvfa" if args.setup == 3 else "centralized"
+    args.critic = args.critic or critic
+    args.curiosity = args.curiosity or curiosity
+    args.curiosity_input = args.curiosity_input or cur_input
+    args.tree_filter = tree if args.tree_filter is None else args.tree_filter
+    args.curiosity_type = args.curiosity_type or "counts"
+    if args.max_episode_steps is None:
+        args.max_episode_steps = 2600 if args.setup == 3 else 2100
+    if args.num_envs_per_agent is None:
+        args.num_envs_per_agent = 3 if args.setup == 3 else 1
+    for name in ("num_envs_per_agent", "num_steps", "update_epochs", "max_episode_steps", "frame_skip",
+                 "total_episodes", "learning_rate", "adam_eps", "progress_interval", "checkpoint_interval", "rnd_features",
+                 "map_interval"):
+        if getattr(args, name) <= 0:
+            raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    for name in ("beta", "ent_coef", "clip_coef", "max_grad_norm", "obs_norm_init_steps", "torch_threads"):
+        if getattr(args, name) < 0:
+            raise ConfigError(f"--{name.replace('_', '-')} must not be negative, got {getattr(args, name)}")
+    for name in ("gamma", "gae_lambda"):
+        if not 0.0 <= getattr(args, name) <= 1.0:
+            raise ConfigError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
+    if args.total_timesteps is not None and args.total_timesteps <= 0:
+        raise ConfigError(f"--total-timesteps must be positive, got {args.total_timesteps}")
+    if args.curiosity_off_after_episodes is not None and args.curiosity_off_after_episodes < 0:
+        raise ConfigError(f"--curiosity-off-after-episodes must not be negative, got {args.curiosity_off_after_episodes}")
+    if args.tree_filter and not (args.curiosity == "centralized" and args.curiosity_type == "counts"):
+        raise ConfigError("--tree-filter needs --curiosity centralized --curiosity-type counts "
+                          "(the filter acts on the non-skilled agent's view of shared counts)")
+    if args.curiosity_type == "rnd" and args.curiosity_input == "state-action" and args.curiosity != "none":
+        raise ConfigError("--curiosity-input state-action needs --curiosity-type counts")
+    if args.resume is not None:
+        if not os.path.isfile(args.resume):
+            raise ConfigError(f"--resume: no checkpoint at {args.resume}")
+        saved = load_checkpoint(args.resume)["args"]
+        for name in RESUME_MUST_MATCH:
+            if saved[name] != getattr(args, name):
+                raise ConfigError(f"--resume: the checkpoint has --{name.replace('_', '-')} {saved[name]}, "
+                                  f"this run {getattr(args, name)}; resume with the same setup")
+    if not os.path.exists(STOCK_WAD):
+        raise ConfigError(f"the vizdoom package has no {STOCK_WAD}; reinstall it: pip install vizdoom")
+    if args.capture_video:
+        try:
+            import moviepy  # noqa: F401  (RecordVideo needs it to write the files)
+        except ImportError:
+            raise ConfigError("--capture-video needs the optional package moviepy: pip install moviepy") from None
+    if args.track:
+        try:
+            import wandb  # noqa: F401
+        except ImportError:
+            raise ConfigError("--track needs wandb: pip install wandb") from None
+    return args
+
+
+# Metrics -----------------------------------------------------------------------------------------
+class AgentTracker:
+    """Per agent: success rate and steps to the goal over the last 100 episodes, the skilled
+    agent's success through the shortcut (_OPT), and the episodes to 90% success and to 80%
+    success through the shortcut (Table 3.3)."""
+
+    def __init__(self):
+        self.success, self.opt, self.steps = deque(maxlen=100), deque(maxlen=100), deque(maxlen=100)
+        self.episodes = 0
+        self.episodes_to_90 = self.episodes_to_80_opt = None
+
+    def add(self, success, through_shortcut, length):
+        self.episodes += 1
+        self.success.append(float(success))
+        self.opt.append(float(success and through_shortcut))
+        self.steps.append(length if success else None)  # Table 3.3: over the successes among the last 100
+        if self.episodes_to_90 is None and len(self.success) == 100 and self.success_rate() >= 0.9:
+            self.episodes_to_90 = self.episodes
+        if self.episodes_to_80_opt is None and len(self.opt) == 100 and self.opt_rate() >= 0.8:
+            self.episodes_to_80_opt = self.episodes
+
+    def state_dict(self):
+        return {k: (list(v) if isinstance(v, deque) else v) for k, v in vars(self).items()}
+
+    def load_state_dict(self, state):
+        for k, v in state.items():
+            setattr(self, k, deque(v, maxlen=100) if isinstance(v, list) else v)
+
+    def success_rate(self):
+        return float(np.mean(self.success)) if self.success else float("nan")
+
+    def opt_rate(self):
+        return float(np.mean(self.opt)) if self.opt else float("nan")
+
+    def steps_to_goal(self):
+        lengths = [n for n in self.steps if n is not None]
+        return float(np.mean(lengths)) if lengths else float("nan")
+
+
+class StopFlag:
+    """Ctrl-C / SIGTERM set a flag; the loop stops at the end of the update in progress."""
+
+    def __init__(self):
+        self.stop = False
+        self._old = {s: signal.signal(s, self._handler) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def _handler(self, signum, frame):
+        if self.stop:
+            raise KeyboardInterrupt
+        self.stop = True
+        print(f"signal {signum}: stopping after this update", flush=True)
+
+    def restore(self):
+        for s, h in self._old.items():
+            signal.signal(s, h)
+
+
+def save_maps(run_dir, maps, save_images):
+    for name, grid in maps.items():  # one .npy per map, as benchmarks/plots.py heatmaps reads them
+        np.save(os.path.join(run_dir, f"{name}.npy"), grid)
+    if not save_images:
+        return
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return
+    for name, grid in maps.items():
+        fig, ax = plt.subplots(figsize=(6, 5))
+        im = ax.imshow(np.asarray(grid, dtype=np.float64).T, origin="lower", cmap="coolwarm" if "diff" in name else "viridis")
+        fig.colorbar(im, ax=ax)
+        ax.set_title(name)
+        ax.set_xlabel("x cell (32 units)")
+        ax.set_ylabel("y cell (32 units)")
+        fig.savefig(os.path.join(run_dir, f"{name}.png"), dpi=80)
+        plt.close(fig)
 
 
 class RunLogger:
