@@ -54,3 +54,39 @@ def test_a_checkpoint_with_pickled_objects_is_refused_in_one_line(module, tmp_pa
     assert run_main(module, argv + ["--resume", str(path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "holds more than tensors" in err[0], err
+
+
+def rng_now():
+    import random
+    return {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state().clone()}
+
+
+def same_rng(a, b):
+    return (a["python"] == b["python"] and torch.equal(a["torch"], b["torch"])
+            and all(np.array_equal(x, y) for x, y in zip(a["numpy"], b["numpy"])))
+
+
+@pytest.mark.parametrize("module", [pc, ph], ids=lambda m: m.__name__)
+def test_resume_restores_every_rng_before_training_goes_on(module, tmp_path, monkeypatch):
+    """A resumed run draws on from the checkpoint's RNG states (python, numpy, torch), not from
+    the freshly seeded ones: restored before the loop starts (the run block does it for every
+    MiniGrid script, the hetero script in its train)."""
+    monkeypatch.chdir(tmp_path)
+    path = checkpoint_of(module, tmp_path)
+    saved = module.load_checkpoint(path)["rng"]
+    seen = []
+    cls = module.Run if module is pc else module.RunLogger  # right after the restore
+    real_init = cls.__init__
+
+    def init(self, *a, **k):
+        real_init(self, *a, **k)
+        seen.append(rng_now())
+
+    monkeypatch.setattr(cls, "__init__", init)
+    argv = (HETERO + ["--map-dir", str(tmp_path / "maps"), "--total-timesteps", "32"]) if module is ph else \
+        SMALL + EXTRA[module] + ["--total-timesteps", "256"]
+    assert isinstance(run_main(module, argv + ["--resume", str(path)]), dict)
+    assert same_rng(seen[0], saved)
+    # and that is not what seeding alone gives
+    torch.manual_seed(1)
+    assert not torch.equal(saved["torch"], torch.get_rng_state())
