@@ -251,6 +251,13 @@ class Agent(nn.Module):
     def get_value(self, obs):
         return self.forward(obs)[1]
 
+    def parameter_counts(self):
+        """Table 4.4's actor, critic (lightweight) and actor+critic parameter counts."""
+        if self.network == "default":
+            return {"actor_critic": parameter_count(self)}
+        return {"actor": parameter_count(self.actor), "critic": parameter_count(self.critic),
+                "actor_critic": parameter_count(self)}
+
     def get_action_and_value(self, obs, action=None):
         logits, value = self.forward(obs)
         dist = torch.distributions.Categorical(logits=logits)
@@ -476,7 +483,8 @@ def train(args):
         })
     envs.close()
 
-    return run.finish(lambda obs: agent(obs)[0], device, unique_states=len(bebold.counts))
+    return run.finish(lambda obs: agent(obs)[0], device, unique_states=len(bebold.counts),
+                      parameters=agent.parameter_counts())
 
 
 # ===== Run management (skip on first reading): envs, checks, checkpoints, signals, logging, evaluation
@@ -779,6 +787,10 @@ def evaluate(policy, args, run_dir, device, n_episodes):
     envs.close()
     return {"eval/episodic_return": float(np.mean(returns)), "eval/episodic_length": float(np.mean(lengths)),
             "eval/episodes": len(returns)}
+
+
+def parameter_count(module):
+    return sum(p.numel() for p in module.parameters())
 
 
 def explained_variance(y_pred, y_true):

@@ -227,6 +227,13 @@ class Agent(nn.Module):
     def get_value(self, obs, extra=None):
         return self.forward(obs, extra)[1]
 
+    def parameter_counts(self):
+        """Table 4.4's actor, critic (lightweight) and actor+critic parameter counts."""
+        if self.network == "default":
+            return {"actor_critic": parameter_count(self)}
+        return {"actor": parameter_count(self.actor), "critic": parameter_count(self.critic),
+                "actor_critic": parameter_count(self)}
+
     def get_action_and_value(self, obs, extra=None, action=None):
         logits, value = self.forward(obs, extra)
         dist = torch.distributions.Categorical(logits=logits)
@@ -360,16 +367,25 @@ class IntrinsicReturnNorm:
 # [shared:dynamics] --------------------------------------------------------------------------
 # Identical in ppo_ride.py and ppo_icm.py: the thesis compares the two under equal conditions.
 class Dynamics(nn.Module):
-    """An embedding phi (--im-network) shaped by two models (RIDE/ICM, thesis Fig. 4.1):
-    forward f(phi(s), onehot a) -> 256 ReLU -> phi(s'), inverse g(phi(s), phi(s')) -> 256 ReLU -> a."""
+    """An embedding phi (--im-network) shaped by two models (RIDE/ICM, thesis Fig. 4.1): forward
+    f(phi(s), onehot a) -> phi(s'), inverse g(phi(s), phi(s')) -> a; hidden layers 256 (default,
+    as RIDE) or 64-64 (lightweight: "this dual FC-64 architecture also applies to the embedding
+    networks", Sec. 4.2.3; Table 4.4's 12,928 and 12,871 parameters), ReLU."""
 
     def __init__(self, obs_shape, n_actions, im_network="default"):
         super().__init__()
         self.phi = Embedding(obs_shape, im_network)
         k = self.phi.out_features
         self.n_actions = n_actions
-        self.forward_model = nn.Sequential(nn.Linear(k + n_actions, 256), nn.ReLU(), nn.Linear(256, k))
-        self.inverse_model = nn.Sequential(nn.Linear(2 * k, 256), nn.ReLU(), nn.Linear(256, n_actions))
+        self.forward_model = self.mlp(k + n_actions, k, im_network)
+        self.inverse_model = self.mlp(2 * k, n_actions, im_network)
+
+    @staticmethod
+    def mlp(n_in, n_out, im_network):
+        if im_network == "default":
+            return nn.Sequential(nn.Linear(n_in, 256), nn.ReLU(), nn.Linear(256, n_out))
+        return nn.Sequential(nn.Linear(n_in, 64), nn.ReLU(), nn.Linear(64, 64), nn.ReLU(),
+                             nn.Linear(64, n_out))
 
     def predict(self, phi, actions):
         """The forward model's f(phi(s), a), the predicted phi(s')."""
@@ -383,6 +399,13 @@ class Dynamics(nn.Module):
         logits = self.inverse_model(torch.cat([phi, phi_next], dim=1))
         forward_loss = ((self.predict(phi, actions) - phi_next) ** 2).mean()
         return forward_loss, nn.functional.cross_entropy(logits, actions)
+
+
+def dynamics_parameters(dynamics):
+    """Table 4.4's embedding, inverse, forward and whole-module (RIDE) parameter counts."""
+    return {"embedding": parameter_count(dynamics.phi), "inverse": parameter_count(dynamics.inverse_model),
+            "forward": parameter_count(dynamics.forward_model),
+            "dynamics": parameter_count(dynamics)}
 
 
 def dynamics_update(dynamics, optimizer, args, obs, next_obs, actions):
@@ -675,7 +698,8 @@ def train(args):
     def policy(obs):  # evaluation plays the exploitative NGU beta, 0
         return agent(obs, torch.zeros(obs.shape[0], 1, device=device) if ngu else None)[0]
 
-    return run.finish(policy, device)
+    parameters = {**agent.parameter_counts(), **dynamics_parameters(dynamics)}
+    return run.finish(policy, device, parameters=parameters)
 
 
 # ===== Run management (skip on first reading): envs, checks, checkpoints, signals, logging, evaluation
@@ -988,6 +1012,10 @@ def evaluate(policy, args, run_dir, device, n_episodes):
     envs.close()
     return {"eval/episodic_return": float(np.mean(returns)), "eval/episodic_length": float(np.mean(lengths)),
             "eval/episodes": len(returns)}
+
+
+def parameter_count(module):
+    return sum(p.numel() for p in module.parameters())
 
 
 def explained_variance(y_pred, y_true):

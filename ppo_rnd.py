@@ -229,6 +229,13 @@ class Agent(nn.Module):
     def get_value(self, obs, extra=None):
         return self.forward(obs, extra)[1]
 
+    def parameter_counts(self):
+        """Table 4.4's actor, critic (lightweight) and actor+critic parameter counts."""
+        if self.network == "default":
+            return {"actor_critic": parameter_count(self)}
+        return {"actor": parameter_count(self.actor), "critic": parameter_count(self.critic),
+                "actor_critic": parameter_count(self)}
+
     def get_action_and_value(self, obs, extra=None, action=None):
         logits, value = self.forward(obs, extra)
         dist = torch.distributions.Categorical(logits=logits)
@@ -672,7 +679,9 @@ def train(args):
     def policy(obs):  # evaluation plays the exploitative NGU beta, 0
         return agent(obs, torch.zeros(obs.shape[0], 1, device=device) if ngu else None)[0]
 
-    return run.finish(policy, device)
+    parameters = {**agent.parameter_counts(), "embedding": parameter_count(rnd.predictor),
+                  "rnd": parameter_count(rnd)}
+    return run.finish(policy, device, parameters=parameters)
 
 
 # ===== Run management (skip on first reading): envs, checks, checkpoints, signals, logging, evaluation
@@ -984,6 +993,10 @@ def evaluate(policy, args, run_dir, device, n_episodes):
     envs.close()
     return {"eval/episodic_return": float(np.mean(returns)), "eval/episodic_length": float(np.mean(lengths)),
             "eval/episodes": len(returns)}
+
+
+def parameter_count(module):
+    return sum(p.numel() for p in module.parameters())
 
 
 def explained_variance(y_pred, y_true):

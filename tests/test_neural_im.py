@@ -252,3 +252,33 @@ def test_ride_and_icm_can_normalise_the_bonus_by_the_intrinsic_return(module):
     sigma = np.std([1.0, 2.0, 3.5, 5.0])
     assert norm(r) == pytest.approx(r / sigma, rel=1e-4)
     assert norm.state_dict()["G"].tolist() == [3.5, 5.0]
+
+
+def test_every_parameter_count_of_table_4_4():
+    """Thesis Table 4.4 (lightweight / default): the networks the scripts build, counted."""
+    n = pride.parameter_count
+    assert pride.Agent(OBS_SHAPE, 7, "lightweight").parameter_counts() == {
+        "actor": 14_087, "critic": 13_697, "actor_critic": 27_784}
+    assert pride.Agent(OBS_SHAPE, 7, "default").parameter_counts() == {"actor_critic": 29_896}
+    assert picm.Agent(OBS_SHAPE, 7, "lightweight").parameter_counts()["actor_critic"] == 27_784
+    for net, embedding, rnd, inverse, forward, ride in (("lightweight", 13_632, 27_264, 12_871, 12_928, 39_431),
+                                                        ("default", 19_392, 38_784, 18_439, 18_464, 56_295)):
+        model = prnd.RND(OBS_SHAPE, net, obs_norm=True)
+        assert (n(model.predictor), n(model.target), n(model)) == (embedding, embedding, rnd)
+        for module in (pride, picm):  # ICM under RIDE's conditions: the same dynamics
+            assert module.dynamics_parameters(module.Dynamics(OBS_SHAPE, 7, net)) == {
+                "embedding": embedding, "inverse": inverse, "forward": forward, "dynamics": ride}
+
+
+@pytest.mark.parametrize("module, expected", [
+    (prnd, {"actor": 14_087, "critic": 13_697, "actor_critic": 27_784, "embedding": 13_632, "rnd": 27_264}),
+    (pride, {"actor": 14_087, "critic": 13_697, "actor_critic": 27_784, "embedding": 13_632, "inverse": 12_871,
+             "forward": 12_928, "dynamics": 39_431}),
+])
+def test_summary_records_the_parameters_of_every_network(module, expected, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # Table 4.5's lw_tot: lightweight IM networks and actor-critic
+    summary = module.main(["--env", "MiniGrid-Empty-5x5-v0", "--num-envs", "2", "--num-steps", "32",
+                           "--total-timesteps", "64", "--minibatch-size", "32", "--network", "lightweight",
+                           "--im-network", "lightweight", "--run-name", "p", "--progress-interval", "1000"]
+                          + (["--obs-norm-init-steps", "0"] if module is prnd else []))
+    assert summary["parameters"] == expected
