@@ -74,6 +74,7 @@ class Args:
     max_grad_norm: float = 0.5  # the maximum norm for gradient clipping
     target_kl: Optional[float] = None  # the target KL divergence for early stopping of the epochs
     network: Literal["default", "lightweight"] = "default"  # conv trunk + heads, or actor/critic MLPs 64-64
+    activation: Literal["relu", "tanh"] = "relu"  # the lightweight MLPs' activation (tanh: RAPID, ch. 5 code)
 
     # Environment
     env_id: Annotated[str, tyro.conf.arg(aliases=("--env",))] = "MiniGrid-MultiRoom-N7-S4-v0"  # MiniGrid id
@@ -179,9 +180,11 @@ def conv_embedding(in_channels):
     return nn.Sequential(*layers, nn.Flatten())
 
 
-def mlp(n_in, n_out, std):
-    """The lightweight actor or critic: n_in -> 64 -> 64 -> n_out, ReLU (thesis Fig. 4.4b)."""
-    return nn.Sequential(layer_init(nn.Linear(n_in, 64)), nn.ReLU(), layer_init(nn.Linear(64, 64)), nn.ReLU(),
+def mlp(n_in, n_out, std, activation="relu"):
+    """The lightweight actor or critic: n_in -> 64 -> 64 -> n_out (thesis Fig. 4.4b); ReLU, or tanh
+    as the thesis's ch. 5 code and RAPID's (--activation)."""
+    act = nn.ReLU if activation == "relu" else nn.Tanh
+    return nn.Sequential(layer_init(nn.Linear(n_in, 64)), act(), layer_init(nn.Linear(64, 64)), act(),
                          layer_init(nn.Linear(64, n_out), std=std))
 
 
@@ -196,7 +199,7 @@ class Agent(nn.Module):
     default: conv trunk -> Linear 256 -> policy and value heads (Fig. 4.4a); lightweight: separate
     actor and critic MLPs (Fig. 4.4b) under one Adam."""
 
-    def __init__(self, obs_shape, n_actions, network="default"):
+    def __init__(self, obs_shape, n_actions, network="default", activation="relu"):
         super().__init__()
         self.network = network
         h, w, c = obs_shape
@@ -208,8 +211,8 @@ class Agent(nn.Module):
             self.actor = layer_init(nn.Linear(256, n_actions), std=0.01)
             self.critic = layer_init(nn.Linear(256, 1), std=1.0)
         else:
-            self.actor = mlp(h * w * c, n_actions, std=0.01)
-            self.critic = mlp(h * w * c, 1, std=1.0)
+            self.actor = mlp(h * w * c, n_actions, std=0.01, activation=activation)
+            self.critic = mlp(h * w * c, 1, std=1.0, activation=activation)
 
     def forward(self, obs):
         """obs: (B, 7, 7, 3) float. Returns (logits, value)."""
@@ -497,7 +500,7 @@ def train(args):
     N, T = args.num_envs, args.num_steps
     batch_size = N * T
     n_actions = envs.single_action_space.n
-    agent = Agent(obs_shape, n_actions, args.network).to(device)
+    agent = Agent(obs_shape, n_actions, args.network, activation=args.activation).to(device)
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps)
 
     # Intrinsic motivation: ICM's embedding and models, the episodic factor

@@ -80,6 +80,7 @@ class Args:
     max_grad_norm: float = 0.5  # the maximum norm for gradient clipping
     target_kl: Optional[float] = None  # the target KL divergence for early stopping of the epochs
     network: Literal["default", "lightweight"] = "lightweight"  # conv trunk + heads, or actor/critic MLPs
+    activation: Literal["relu", "tanh"] = "relu"  # the lightweight MLPs' activation (tanh: RAPID, ch. 5 code)
 
     # Environment
     env_id: Annotated[str, tyro.conf.arg(aliases=("--env",))] = "MiniGrid-KeyCorridorS4R3-v0"  # MiniGrid id
@@ -221,9 +222,11 @@ def conv_embedding(in_channels):
     return nn.Sequential(*layers, nn.Flatten())
 
 
-def mlp(n_in, n_out, std):
-    """The lightweight actor or critic: n_in -> 64 -> 64 -> n_out, ReLU (thesis Fig. 4.4b)."""
-    return nn.Sequential(layer_init(nn.Linear(n_in, 64)), nn.ReLU(), layer_init(nn.Linear(64, 64)), nn.ReLU(),
+def mlp(n_in, n_out, std, activation="relu"):
+    """The lightweight actor or critic: n_in -> 64 -> 64 -> n_out (thesis Fig. 4.4b); ReLU, or tanh
+    as the thesis's ch. 5 code and RAPID's (--activation)."""
+    act = nn.ReLU if activation == "relu" else nn.Tanh
+    return nn.Sequential(layer_init(nn.Linear(n_in, 64)), act(), layer_init(nn.Linear(64, 64)), act(),
                          layer_init(nn.Linear(64, n_out), std=std))
 
 
@@ -238,7 +241,7 @@ class Agent(nn.Module):
     default: conv trunk -> Linear 256 -> policy and value heads (Fig. 4.4a); lightweight: separate
     actor and critic MLPs (Fig. 4.4b) under one Adam."""
 
-    def __init__(self, obs_shape, n_actions, network="default"):
+    def __init__(self, obs_shape, n_actions, network="default", activation="relu"):
         super().__init__()
         self.network = network
         h, w, c = obs_shape
@@ -250,8 +253,8 @@ class Agent(nn.Module):
             self.actor = layer_init(nn.Linear(256, n_actions), std=0.01)
             self.critic = layer_init(nn.Linear(256, 1), std=1.0)
         else:
-            self.actor = mlp(h * w * c, n_actions, std=0.01)
-            self.critic = mlp(h * w * c, 1, std=1.0)
+            self.actor = mlp(h * w * c, n_actions, std=0.01, activation=activation)
+            self.critic = mlp(h * w * c, 1, std=1.0, activation=activation)
 
     def forward(self, obs):
         """obs: (B, 7, 7, 3) float. Returns (logits, value)."""
@@ -558,7 +561,7 @@ def train(args):
     obs_shape = envs.single_observation_space.shape
     N, T = args.num_envs, args.num_steps
     batch_size = N * T
-    agent = Agent(obs_shape, envs.single_action_space.n, args.network).to(device)
+    agent = Agent(obs_shape, envs.single_action_space.n, args.network, activation=args.activation).to(device)
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps)
     bc_optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps)
 

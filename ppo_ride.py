@@ -79,6 +79,7 @@ class Args:
     max_grad_norm: float = 0.5  # the maximum norm for gradient clipping
     target_kl: Optional[float] = None  # the target KL divergence for early stopping of the epochs
     network: Literal["default", "lightweight"] = "default"  # conv trunk + heads, or actor/critic MLPs 64-64
+    activation: Literal["relu", "tanh"] = "relu"  # the lightweight MLPs' activation (tanh: RAPID, ch. 5 code)
 
     # Environment
     env_id: Annotated[str, tyro.conf.arg(aliases=("--env",))] = "MiniGrid-MultiRoom-N7-S4-v0"  # MiniGrid id
@@ -184,9 +185,11 @@ def conv_embedding(in_channels):
     return nn.Sequential(*layers, nn.Flatten())
 
 
-def mlp(n_in, n_out, std):
-    """The lightweight actor or critic: n_in -> 64 -> 64 -> n_out, ReLU (thesis Fig. 4.4b)."""
-    return nn.Sequential(layer_init(nn.Linear(n_in, 64)), nn.ReLU(), layer_init(nn.Linear(64, 64)), nn.ReLU(),
+def mlp(n_in, n_out, std, activation="relu"):
+    """The lightweight actor or critic: n_in -> 64 -> 64 -> n_out (thesis Fig. 4.4b); ReLU, or tanh
+    as the thesis's ch. 5 code and RAPID's (--activation)."""
+    act = nn.ReLU if activation == "relu" else nn.Tanh
+    return nn.Sequential(layer_init(nn.Linear(n_in, 64)), act(), layer_init(nn.Linear(64, 64)), act(),
                          layer_init(nn.Linear(64, n_out), std=std))
 
 
@@ -200,7 +203,7 @@ class Agent(nn.Module):
     default: conv trunk -> Linear 256 -> policy and value heads (Fig. 4.4a); lightweight: separate
     actor and critic MLPs (Fig. 4.4b) under one Adam. extra_inputs: the NGU beta, appended."""
 
-    def __init__(self, obs_shape, n_actions, network="default", extra_inputs=0):
+    def __init__(self, obs_shape, n_actions, network="default", extra_inputs=0, activation="relu"):
         super().__init__()
         self.network = network
         h, w, c = obs_shape
@@ -212,8 +215,8 @@ class Agent(nn.Module):
             self.actor = layer_init(nn.Linear(256, n_actions), std=0.01)
             self.critic = layer_init(nn.Linear(256, 1), std=1.0)
         else:
-            self.actor = mlp(h * w * c + extra_inputs, n_actions, std=0.01)
-            self.critic = mlp(h * w * c + extra_inputs, 1, std=1.0)
+            self.actor = mlp(h * w * c + extra_inputs, n_actions, std=0.01, activation=activation)
+            self.critic = mlp(h * w * c + extra_inputs, 1, std=1.0, activation=activation)
 
     def forward(self, obs, extra=None):
         """obs: (B, 7, 7, 3) float; extra: (B, k) or None. Returns (logits, value)."""
@@ -569,7 +572,8 @@ def train(args):
     batch_size = N * T
     ngu = args.beta_schedule == "ngu"
     n_actions = envs.single_action_space.n
-    agent = Agent(obs_shape, n_actions, args.network, extra_inputs=1 if ngu else 0).to(device)
+    agent = Agent(obs_shape, n_actions, args.network, extra_inputs=1 if ngu else 0,
+                  activation=args.activation).to(device)
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps)
 
     # Intrinsic motivation: RIDE's embedding and models, the episodic factor, and beta

@@ -192,3 +192,15 @@ def test_rapid_options_run(extra, tmp_path, monkeypatch):
         assert rows[0]["charts/intrinsic_reward"] > 0
     if "--w0" in extra:
         assert rows[-1]["rapid/w0_S_ext"] == 0.0
+
+
+@pytest.mark.parametrize("module", [pb, pr])
+def test_tanh_activation_of_the_lightweight_mlps(module, tmp_path, monkeypatch):
+    """--activation tanh: the MLPs of RAPID's and the thesis's ch. 5 code (thesis grids use it)."""
+    agent = module.Agent((7, 7, 3), 7, "lightweight", activation="tanh")
+    kinds = {type(m) for m in agent.modules()}
+    assert torch.nn.Tanh in kinds and torch.nn.ReLU not in kinds
+    assert torch.nn.ReLU in {type(m) for m in module.Agent((7, 7, 3), 7, "lightweight").modules()}
+    monkeypatch.chdir(tmp_path)
+    args = SMALL + ["--run-name", "t", "--activation", "tanh"] + (["--bc-batch-size", "8"] if module is pr else [])
+    assert run_main(module, args)["global_step"] == 512

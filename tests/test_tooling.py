@@ -223,3 +223,33 @@ def test_curves_and_heatmaps_are_written(tmp_path):
     np.save(tmp_path / "not_a_map.npy", np.arange(5))
     png = plots.heatmaps(str(tmp_path), str(tmp_path / "maps"))
     assert [os.path.basename(p) for p in png] == ["visits_agent0.png"]
+
+
+def _flag_values(flags):
+    return {a: b for a, b in zip(flags, flags[1:] + [None]) if a.startswith("--")}
+
+
+@pytest.mark.parametrize("name, steps, minibatch", [
+    ("ch5_fig5_4.json", "128", "32"), ("ch5_im_variants.json", "128", "32"), ("ch5_fig5_7.json", "128", "32"),
+    ("ch5_fig5_8.json", "2048", "512"), ("ch5_ratios.json", "2048", "512"),
+])
+def test_chapter_5_grids_run_the_thesis_setup(name, steps, minibatch):
+    """Sec. 5.4: one agent, T = 128, 4 minibatches of 32, lr 1e-4, c2 0.01, tanh MLPs; Sec. 5.4.5:
+    T = 2048 with 4 minibatches of 512 (Figs. 5.8, 5.9)."""
+    runs = run_grid.expand(run_grid.load_grid(os.path.join(ROOT, "benchmarks", "grids", name)))
+    assert runs
+    for run in runs:
+        f = _flag_values(run.flags)
+        assert (f["--num-envs"], f["--num-steps"], f["--minibatch-size"]) == ("1", steps, minibatch), run.flags
+        assert (f["--learning-rate"], f["--ent-coef"], f["--activation"]) == ("1e-4", "0.01", "tanh")
+
+
+@pytest.mark.parametrize("name", ["ch4_beta.json", "ch4_networks.json", "ch4_scaling.json"])
+def test_chapter_4_grids_use_raw_bonuses(name):
+    """The thesis's ch. 4 runs: no Eq. 3.7 in RND, no Eq. 3.6 anywhere (beta was searched on raw bonuses)."""
+    for run in run_grid.expand(run_grid.load_grid(os.path.join(ROOT, "benchmarks", "grids", name))):
+        if run.script == "ppo_rnd.py":
+            assert {"--no-rnd-obs-norm", "--no-int-reward-norm"} <= set(run.flags)
+        if run.script == "ppo_ride.py":
+            assert "--no-int-reward-norm" in run.flags
+        assert "--int-reward-norm" not in run.flags
