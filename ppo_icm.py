@@ -905,8 +905,10 @@ class OptimalTracker:
 
 
 def evaluate(policy, args, run_dir, device, n_episodes):
-    """The final (stochastic) policy, logits = policy(obs), on new levels until n_episodes end."""
+    """The final (stochastic) policy, logits = policy(obs), on new levels: each env plays its share
+    of n_episodes, so that short (often successful) episodes are not favoured."""
     n = min(args.num_envs, n_episodes)
+    share = [n_episodes // n + (i < n_episodes % n) for i in range(n)]
     envs = make_envs(eval_args(args), run_dir, num_envs=n, capture_video=False)
     obs, _ = envs.reset(seed=env_seeds(args.seed + 1_000_000, n))
     returns, lengths = [], []
@@ -915,8 +917,9 @@ def evaluate(policy, args, run_dir, device, n_episodes):
             logits = policy(torch.as_tensor(obs, device=device).float())
             action = torch.distributions.Categorical(logits=logits).sample()
         obs, _, terminated, truncated, infos = envs.step(action.cpu().numpy())
-        for fi in split_autoreset(obs, terminated, truncated, infos)[1]:
-            if fi is not None and "episode" in fi and len(returns) < n_episodes:
+        for i, fi in enumerate(split_autoreset(obs, terminated, truncated, infos)[1]):
+            if fi is not None and "episode" in fi and share[i] > 0:
+                share[i] -= 1
                 returns.append(float(fi["episode"]["r"]))
                 lengths.append(int(fi["episode"]["l"]))
     envs.close()

@@ -347,3 +347,30 @@ def test_beta_is_applied_per_env_and_per_step(module, schedule, monkeypatch, tmp
     if schedule == "adaptive":  # the bonus fell in both envs, and so did beta, each env by its own ratio
         assert (spy.combine[1]["beta"][0] < beta).all()
         assert spy.combine[1]["beta"][0, 0] != pytest.approx(spy.combine[1]["beta"][0, 1], rel=1e-3)
+
+
+@pytest.mark.parametrize("module", [pc, pb], ids=lambda m: m.__name__)
+def test_evaluation_takes_each_envs_share_of_the_episodes(module, monkeypatch, tmp_path):
+    """Env 0's episodes are 1 step long and pay 1, env 1's are 5 steps and pay 0: the first 4
+    episodes to end are all env 0's (mean 1.0); a share of 2 each gives (1 + 1 + 0 + 0) / 4."""
+    Scripts(module, monkeypatch, [[episode([0, 1], [1.0])], [episode([0, 1, 2, 3, 4, 5], [0.0] * 5)]])
+    agent = module.Agent((7, 7, 3), 7, "lightweight")
+    stats = module.evaluate(lambda obs: agent(obs)[0], args_for(module), str(tmp_path), "cpu", 4)
+    assert stats["eval/episodes"] == 4
+    assert stats["eval/episodic_return"] == pytest.approx(0.5) and stats["eval/episodic_length"] == pytest.approx(3.0)
+    stats = module.evaluate(lambda obs: agent(obs)[0], args_for(module), str(tmp_path), "cpu", 3)  # shares 2 and 1
+    assert stats["eval/episodic_return"] == pytest.approx(2 / 3)
+
+
+@pytest.mark.parametrize("module", [pc, prnd, pride], ids=lambda m: m.__name__)
+def test_ngu_measures_the_return_of_its_exploiting_env_alone(module, monkeypatch, tmp_path):
+    """Sec. 4.2.1: the NGU family exploits with its beta = 0 env (the last); its episodes alone give
+    the 100-episode return and frames to optimal. Env 1 (the last here) ends 3 episodes of
+    return 0.5 in 12 steps, env 0 four of return 1."""
+    monkeypatch.chdir(tmp_path)
+    Scripts(module, monkeypatch, [ENV0, ENV1])
+    extra = {"int_reward_norm": False} if module in NEURAL else {}
+    ngu = module.train(args_for(module, beta_schedule="ngu", **extra))
+    assert (ngu["episodes"], ngu["final_episodic_return"]) == (3, pytest.approx(0.5))
+    static = module.train(args_for(module, **extra))
+    assert (static["episodes"], static["final_episodic_return"]) == (7, pytest.approx((4 + 1.5) / 7))
