@@ -5,7 +5,7 @@ Thesis: A. Andres, "Intrinsic motivation for sample efficiency in RL" (2023), ch
 4.1; Eq. 4.2); ICM as in Pathak et al. (2017), with RIDE's embedding, models and losses.
 
     r_int_t = ||f(phi(s_t), a_t) - phi(s_{t+1})||_2                                      (Eq. 4.2)
-    L_phi = 10 MSE(f(phi(s), a), phi(s')) + 0.1 CE(g(phi(s), phi(s')), a)   (--forward-coef, --inverse-coef)
+    L_phi = 10 ||f(phi(s), a) - phi(s')||_2 + 0.1 CE(g(phi(s), phi(s')), a)   (--forward-coef, --inverse-coef)
       episodic scaling: ep / sqrt(N_ep(s')) (Eq. 4.4), first * 1[N_ep(s') == 1] (Eq. 4.5)
     r_t = r_ext_t + beta * r_int_t, beta = 0.05                                         (Eq. 2.25)
 
@@ -54,7 +54,7 @@ class Args:
     im_learning_rate: float = 1e-4  # learning rate of the IM networks' own Adam
     im_max_grad_norm: float = 0.5  # gradient-norm clip of the IM networks
     im_epochs: int = 1  # IM gradient steps per rollout, each on the whole rollout as one batch
-    forward_coef: float = 10.0  # weight of the forward model's MSE in the embedding loss
+    forward_coef: float = 10.0  # weight of the forward model's L2 error in the embedding loss
     inverse_coef: float = 0.1  # weight of the inverse model's cross-entropy in the embedding loss
     int_reward_norm: bool = False  # divide r_int by the running std of the intrinsic return (Eq. 3.6)
 
@@ -388,11 +388,13 @@ class Dynamics(nn.Module):
         return self.forward_model(torch.cat([phi, onehot], dim=1))
 
     def losses(self, obs, next_obs, actions):
-        """Forward MSE (over features and batch) and inverse cross-entropy on one batch. As in
-        RIDE's code, both flow into phi: the inverse loss keeps phi from collapsing."""
+        """The forward model's L2 error ||f(phi(s), a) - phi(s')||_2 per sample, averaged over the
+        batch (RIDE's and the thesis's code: its gradient does not fade as the error shrinks, so phi
+        stays small), and the inverse cross-entropy. Both flow into phi, as in RIDE's code: the
+        inverse loss keeps phi from collapsing."""
         phi, phi_next = self.phi(obs), self.phi(next_obs)
         logits = self.inverse_model(torch.cat([phi, phi_next], dim=1))
-        forward_loss = ((self.predict(phi, actions) - phi_next) ** 2).mean()
+        forward_loss = torch.linalg.vector_norm(self.predict(phi, actions) - phi_next, dim=1).mean()
         return forward_loss, nn.functional.cross_entropy(logits, actions)
 
 
@@ -404,7 +406,7 @@ def dynamics_parameters(dynamics):
 
 
 def dynamics_update(dynamics, optimizer, args, obs, next_obs, actions):
-    """One step on forward_coef * forward MSE + inverse_coef * inverse CE (RIDE's 10 and 0.1)."""
+    """One step on forward_coef * forward L2 + inverse_coef * inverse CE (RIDE's 10 and 0.1)."""
     forward_loss, inverse_loss = dynamics.losses(obs, next_obs, actions)
     loss = args.forward_coef * forward_loss + args.inverse_coef * inverse_loss
     return {"losses/im_loss": im_step(dynamics, optimizer, loss, args.im_max_grad_norm),

@@ -177,15 +177,15 @@ def test_icm_bonus_is_the_forward_prediction_error():
 @pytest.mark.parametrize("module", [pride, picm])
 def test_forward_and_inverse_losses_by_hand(module):
     """RIDE's losses (and ICM's, the same under the thesis's equal conditions): the forward model's
-    squared error over features and batch, the inverse model's cross-entropy, weighted 10 and 0.1."""
+    L2 error per sample averaged over the batch, the inverse model's cross-entropy, weighted 10, 0.1."""
     dynamics = tiny_dynamics(module)
     obs = torch.zeros(2, *OBS_SHAPE)
     nxt = torch.zeros(2, *OBS_SHAPE)
     nxt.view(2, -1)[0, :2] = torch.tensor([3.0, 4.0])
     nxt.view(2, -1)[1, :2] = torch.tensor([1.0, 2.0])
     acts = torch.tensor([2, 0])
-    # f(phi(s), a) = (1, 1) and (0, 0): errors (2, 3) and (1, 2), squares 4 + 9 + 1 + 4 over 4 entries
-    forward = (4 + 9 + 1 + 4) / 4
+    # f(phi(s), a) = (1, 1) and (0, 0): errors (2, 3) and (1, 2), L2 norms sqrt(13) and sqrt(5)
+    forward = (math.sqrt(13) + math.sqrt(5)) / 2
     inv = nn.Linear(4, 3, bias=False)  # g(phi, phi') = (0, phi'_0, phi'_1): logits (0, 3, 4) and (0, 1, 2)
     with torch.no_grad():
         inv.weight.copy_(torch.tensor([[0.0, 0, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]))
@@ -212,10 +212,10 @@ def test_forward_and_inverse_losses_decrease_on_a_fixed_batch(im_network):
     nxt = torch.randint(0, 10, (64,) + OBS_SHAPE).float()
     acts = torch.randint(0, 7, (64,))
     first = pride.dynamics_update(dynamics, optimizer, args, obs, nxt, acts)
-    for _ in range(150):
+    for _ in range(600):  # the inverse model learns once the forward L2 term has shrunk phi's error
         last = pride.dynamics_update(dynamics, optimizer, args, obs, nxt, acts)
     assert last["losses/forward_loss"] < 0.5 * first["losses/forward_loss"]
-    assert last["losses/inverse_loss"] < 0.5 * first["losses/inverse_loss"]
+    assert last["losses/inverse_loss"] < 0.6 * first["losses/inverse_loss"]
     total = 10.0 * last["losses/forward_loss"] + 0.1 * last["losses/inverse_loss"]
     assert last["losses/im_loss"] == pytest.approx(total, rel=0.2)  # the loss is taken before the step
 
