@@ -62,7 +62,7 @@ class Args:
     adam_eps: float = 1e-8  # epsilon of Adam
     gamma: float = 0.99  # the discount factor gamma
     gae_lambda: float = 0.95  # the lambda of the generalized advantage estimation
-    minibatch_size: int = 256  # the minibatch size (must divide num_envs * num_steps)
+    num_minibatches: int = 8  # minibatches per epoch (must divide num_envs * num_steps; 8 of 256 here)
     update_epochs: int = 4  # the K epochs to update the policy
     norm_adv: bool = False  # if toggled, advantages are normalised per minibatch
     clip_coef: float = 0.2  # the surrogate clipping coefficient
@@ -353,12 +353,13 @@ def compute_gae(rewards, values, dones, bootstrap, next_value, gamma, gae_lambda
 def ppo_update(agent, optimizer, args, b, device):
     """Clipped-surrogate PPO over the flattened batch b (dict of tensors). Returns loss stats."""
     batch_size = b["obs"].shape[0]
+    minibatch_size = batch_size // args.num_minibatches
     inds = np.arange(batch_size)
     clipfracs, approx_kls, old_approx_kls = [], [], []
     for _ in range(args.update_epochs):
         np.random.shuffle(inds)
-        for start in range(0, batch_size, args.minibatch_size):
-            mb = torch.as_tensor(inds[start:start + args.minibatch_size], device=device)
+        for start in range(0, batch_size, minibatch_size):
+            mb = torch.as_tensor(inds[start:start + minibatch_size], device=device)
             extra = b["extra"][mb] if b["extra"] is not None else None
             _, newlogprob, entropy, newvalue = agent.get_action_and_value(b["obs"][mb], extra,
                                                                           b["actions"][mb])
@@ -596,7 +597,7 @@ def check_common_args(args):
         raise ConfigError(f"unknown env id '{args.env_id}'{hint}")
     if not str(gym.registry[args.env_id].entry_point).startswith("minigrid"):
         raise ConfigError(f"'{args.env_id}' is not a MiniGrid env; this script needs the 7x7x3 MiniGrid view")
-    for name in ("num_envs", "num_steps", "minibatch_size", "update_epochs", "total_timesteps",
+    for name in ("num_envs", "num_steps", "num_minibatches", "update_epochs", "total_timesteps",
                  "checkpoint_interval", "learning_rate", "adam_eps", "progress_interval"):
         if not getattr(args, name) > 0:
             raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
@@ -611,9 +612,9 @@ def check_common_args(args):
         if getattr(args, name) is not None and getattr(args, name) <= 0:
             raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     batch_size = args.num_envs * args.num_steps
-    if batch_size % args.minibatch_size != 0:
+    if batch_size % args.num_minibatches != 0:
         raise ConfigError(f"num_envs * num_steps = {batch_size} is not divisible by "
-                          f"--minibatch-size {args.minibatch_size}")
+                          f"--num-minibatches {args.num_minibatches}")
     if args.total_timesteps < batch_size:
         raise ConfigError(f"--total-timesteps {args.total_timesteps} is smaller than one batch "
                           f"(num_envs * num_steps = {batch_size})")

@@ -18,7 +18,7 @@ Figs. 5.7, 5.9); xi, off-policy per PPO update, is logged (Fig. 5.6, Table 5.1).
 Where it differs from the thesis and RAPID's code (the why in docs/rapid_bebold.md): the PPO of
 ppo_bebold.py (16 x 128 steps, 16 minibatches of 128, lr 3e-4); the episodes of a rollout are
 ranked and cloned after its PPO update, not mid-rollout; BC has its own Adam. RAPID's original:
---num-envs 1 --num-steps 128 --minibatch-size 32 --learning-rate 1e-4
+--num-envs 1 --num-steps 128 --num-minibatches 4 --learning-rate 1e-4
 
 Usage:  python ppo_rapid_bebold.py --env MiniGrid-MultiRoom-N7-S8-v0
 Docs:   docs/rapid_bebold.md. Checks, checkpoints, signals, logging and evaluation are in the appendix.
@@ -70,7 +70,7 @@ class Args:
     adam_eps: float = 1e-5  # epsilon of Adam
     gamma: float = 0.99  # the discount factor gamma
     gae_lambda: float = 0.95  # the lambda of the generalized advantage estimation
-    minibatch_size: Optional[int] = None  # must divide num_envs * num_steps; default a 16th (128 of 2048)
+    num_minibatches: int = 16  # minibatches per epoch (must divide num_envs * num_steps; 16 of 128 here)
     update_epochs: int = 4  # the K epochs to update the policy
     norm_adv: bool = True  # if toggled, advantages are normalised per minibatch
     clip_coef: float = 0.2  # the surrogate clipping coefficient
@@ -505,12 +505,13 @@ def compute_gae(rewards, values, dones, bootstrap, next_value, gamma, gae_lambda
 def ppo_update(agent, optimizer, args, b, device):
     """Clipped-surrogate PPO over the flattened batch b (dict of tensors). Returns loss stats."""
     batch_size = b["obs"].shape[0]
+    minibatch_size = batch_size // args.num_minibatches
     inds = np.arange(batch_size)
     clipfracs, approx_kls, old_approx_kls = [], [], []
     for _ in range(args.update_epochs):
         np.random.shuffle(inds)
-        for start in range(0, batch_size, args.minibatch_size):
-            mb = torch.as_tensor(inds[start:start + args.minibatch_size], device=device)
+        for start in range(0, batch_size, minibatch_size):
+            mb = torch.as_tensor(inds[start:start + minibatch_size], device=device)
             _, newlogprob, entropy, newvalue = agent.get_action_and_value(b["obs"][mb], b["actions"][mb])
             logratio = newlogprob - b["logprobs"][mb]
             ratio = logratio.exp()
@@ -711,8 +712,6 @@ def train(args):
 
 # ===== Run management (skip on first reading): envs, checks, checkpoints, signals, logging, evaluation
 def check_args(args):
-    if args.minibatch_size is None and args.num_envs > 0 and args.num_steps > 0:
-        args.minibatch_size = max(1, args.num_envs * args.num_steps // 16)
     check_common_args(args)
     if args.num_levels < 0:
         raise ConfigError(f"--num-levels must not be negative, got {args.num_levels}")
@@ -784,7 +783,7 @@ def check_common_args(args):
         raise ConfigError(f"unknown env id '{args.env_id}'{hint}")
     if not str(gym.registry[args.env_id].entry_point).startswith("minigrid"):
         raise ConfigError(f"'{args.env_id}' is not a MiniGrid env; this script needs the 7x7x3 MiniGrid view")
-    for name in ("num_envs", "num_steps", "minibatch_size", "update_epochs", "total_timesteps",
+    for name in ("num_envs", "num_steps", "num_minibatches", "update_epochs", "total_timesteps",
                  "checkpoint_interval", "learning_rate", "adam_eps", "progress_interval"):
         if not getattr(args, name) > 0:
             raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
@@ -799,9 +798,9 @@ def check_common_args(args):
         if getattr(args, name) is not None and getattr(args, name) <= 0:
             raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     batch_size = args.num_envs * args.num_steps
-    if batch_size % args.minibatch_size != 0:
+    if batch_size % args.num_minibatches != 0:
         raise ConfigError(f"num_envs * num_steps = {batch_size} is not divisible by "
-                          f"--minibatch-size {args.minibatch_size}")
+                          f"--num-minibatches {args.num_minibatches}")
     if args.total_timesteps < batch_size:
         raise ConfigError(f"--total-timesteps {args.total_timesteps} is smaller than one batch "
                           f"(num_envs * num_steps = {batch_size})")

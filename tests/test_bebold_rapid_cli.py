@@ -10,14 +10,14 @@ from conftest import assert_one_line_error, read_jsonl, run_main
 import ppo_bebold as pb
 import ppo_rapid_bebold as pr
 
-SMALL = ["--env", "MiniGrid-Empty-5x5-v0", "--num-envs", "4", "--num-steps", "32", "--minibatch-size", "64",
+SMALL = ["--env", "MiniGrid-Empty-5x5-v0", "--num-envs", "4", "--num-steps", "32", "--num-minibatches", "2",
          "--total-timesteps", "512", "--progress-interval", "1000"]
 
 
 @pytest.mark.parametrize("module, argv, message", [
     (pb, ["--env", "MiniGrid-KeyCorridorS4R4-v1"], "did you mean"),
     (pb, ["--num-levels", "-1"], "--num-levels must not be negative"),
-    (pb, ["--num-envs", "3", "--minibatch-size", "512"], "not divisible by --minibatch-size"),
+    (pb, ["--num-envs", "3", "--num-minibatches", "5"], "not divisible by --num-minibatches"),
     (pr, ["--env", "MiniGrid-MultiRoom-N7-S9-v0"], "did you mean"),
     (pr, ["--bc-ratio", "4-1"], "--bc-ratio must look like 4:1"),
     (pr, ["--w1", "-0.1"], "--w1 must not be negative"),
@@ -158,11 +158,21 @@ def test_rapid_resume_carries_the_buffer_on(tmp_path, monkeypatch):
 def test_the_original_single_env_rollout(module, tmp_path, monkeypatch):
     # RAPID's own PPO, with the flags the docstrings give: 1 env x 128 steps, 4 minibatches of 32
     monkeypatch.chdir(tmp_path)
-    argv = ["--env", "MiniGrid-Empty-5x5-v0", "--num-envs", "1", "--num-steps", "128", "--minibatch-size", "32",
+    argv = ["--env", "MiniGrid-Empty-5x5-v0", "--num-envs", "1", "--num-steps", "128", "--num-minibatches", "4",
             "--learning-rate", "1e-4", "--total-timesteps", "256", "--run-name", "one"]
     summary = run_main(module, argv + (["--bc-batch-size", "8"] if module is pr else []))
     config = json.loads((tmp_path / "runs" / "one" / "config.json").read_text())
-    assert config["minibatch_size"] == 32 and config["learning_rate"] == 1e-4 and summary["global_step"] == 256
+    assert config["num_minibatches"] == 4 and config["learning_rate"] == 1e-4 and summary["global_step"] == 256
+    sizes = []
+    real = module.ppo_update
+
+    def spy(agent, optimizer, args, b, device):
+        sizes.append(b["obs"].shape[0] // args.num_minibatches)
+        return real(agent, optimizer, args, b, device)
+
+    monkeypatch.setattr(module, "ppo_update", spy)
+    run_main(module, argv + ["--run-name", "mb"] + (["--bc-batch-size", "8"] if module is pr else []))
+    assert sizes == [32, 32]  # the thesis's 4 minibatches of 32
 
 
 @pytest.mark.parametrize("module", [pb, pr])
@@ -170,10 +180,7 @@ def test_default_minibatch_and_learning_rate(module):
     # 16 x 128 = 2048 per update in 16 minibatches of 128, lr 3e-4 (both scripts' docstrings say why)
     args = module.Args()
     module.check_args(args)
-    assert (args.minibatch_size, args.learning_rate) == (128, 3e-4)
-    args = module.Args(num_envs=4, num_steps=32)
-    module.check_args(args)
-    assert args.minibatch_size == 8
+    assert (args.num_minibatches, args.learning_rate) == (16, 3e-4)
 
 
 @pytest.mark.parametrize("extra", [

@@ -14,7 +14,7 @@ import ppo_rapid_bebold as pr
 import ppo_ride as pride
 import ppo_rnd as prnd
 
-SMALL = ["--num-envs", "2", "--num-steps", "32", "--total-timesteps", "128", "--minibatch-size", "32",
+SMALL = ["--num-envs", "2", "--num-steps", "32", "--total-timesteps", "128", "--num-minibatches", "2",
          "--torch-threads", "1", "--progress-interval", "1000"]
 EXTRA = {pr: ["--env", "MiniGrid-Empty-5x5-v0", "--bc-batch-size", "8"], prnd: [], pride: [], picm: [], pc: [], pb: []}
 HETERO = ["--num-steps", "8", "--total-timesteps", "16", "--num-envs-per-agent", "2", "--obs-norm-init-steps", "4",

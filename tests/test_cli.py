@@ -13,7 +13,7 @@ import ppo_counts as pc
 import conftest
 from conftest import ROOT, hide_module, read_jsonl
 
-SMALL = ["--env", "MiniGrid-Empty-5x5-v0", "--num-envs", "4", "--num-steps", "32", "--minibatch-size", "64",
+SMALL = ["--env", "MiniGrid-Empty-5x5-v0", "--num-envs", "4", "--num-steps", "32", "--num-minibatches", "2",
          "--total-timesteps", "512", "--progress-interval", "1000"]
 
 
@@ -24,7 +24,7 @@ def run_main(argv):
 @pytest.mark.parametrize("argv, message", [
     (["--env", "MiniGrid-MultiRom-N7-S4-v0"], "did you mean MiniGrid-MultiRoom-N7-S4-v0"),
     (["--env", "CartPole-v1"], "not a MiniGrid env"),
-    (["--num-envs", "3", "--minibatch-size", "256"], "not divisible by --minibatch-size"),
+    (["--num-envs", "3", "--num-minibatches", "5"], "not divisible by --num-minibatches"),
     (["--num-steps", "0"], "--num-steps must be positive"),
     (["--total-timesteps", "-5"], "--total-timesteps must be positive"),
     (["--total-timesteps", "1000"], "smaller than one batch"),

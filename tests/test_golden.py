@@ -18,7 +18,7 @@ sys.path.insert(0, HERE)
 
 from conftest import run_main  # noqa: E402
 
-SMALL = ["--num-envs", "4", "--num-steps", "32", "--total-timesteps", "512", "--minibatch-size", "64",
+SMALL = ["--num-envs", "4", "--num-steps", "32", "--total-timesteps", "512", "--num-minibatches", "2",
          "--seed", "3", "--torch-threads", "1", "--progress-interval", "1000"]  # recorded with --env-workers 0
 EMPTY = ["--env", "MiniGrid-Empty-5x5-v0"]  # short episodes: RAPID's buffer fills and BC runs
 HETERO = ["--num-steps", "8", "--total-timesteps", "32", "--num-envs-per-agent", "2", "--obs-norm-init-steps", "4",

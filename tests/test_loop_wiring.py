@@ -42,7 +42,7 @@ def r(n):
 
 
 def args_for(module, **kw):
-    return module.Args(env_id="MiniGrid-Empty-5x5-v0", num_envs=N, num_steps=T, minibatch_size=2 * T,
+    return module.Args(env_id="MiniGrid-Empty-5x5-v0", num_envs=N, num_steps=T, num_minibatches=1,
                        total_timesteps=U * N * T, run_name="wiring", torch_threads=1, progress_interval=1e6, **kw)
 
 

@@ -49,7 +49,7 @@ def tiny_env_fn(period=1000):
 
 
 def tiny_args(module, **kw):
-    return module.Args(env_id="MiniGrid-Empty-5x5-v0", num_envs=2, num_steps=16, minibatch_size=32,
+    return module.Args(env_id="MiniGrid-Empty-5x5-v0", num_envs=2, num_steps=16, num_minibatches=1,
                        total_timesteps=32, run_name="tiny", progress_interval=1000.0, **kw)
 
 

@@ -9,7 +9,7 @@ import ppo_icm as picm
 import ppo_ride as pride
 import ppo_rnd as prnd
 
-SMALL = ["--env", "MiniGrid-Empty-5x5-v0", "--num-envs", "4", "--num-steps", "32", "--minibatch-size", "64",
+SMALL = ["--env", "MiniGrid-Empty-5x5-v0", "--num-envs", "4", "--num-steps", "32", "--num-minibatches", "2",
          "--total-timesteps", "512", "--progress-interval", "1000"]
 MODULES = [prnd, pride, picm]
 

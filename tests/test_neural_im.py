@@ -278,7 +278,7 @@ def test_every_parameter_count_of_table_4_4():
 def test_summary_records_the_parameters_of_every_network(module, expected, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # Table 4.5's lw_tot: lightweight IM networks and actor-critic
     summary = module.main(["--env", "MiniGrid-Empty-5x5-v0", "--num-envs", "2", "--num-steps", "32",
-                           "--total-timesteps", "64", "--minibatch-size", "32", "--network", "lightweight",
+                           "--total-timesteps", "64", "--num-minibatches", "2", "--network", "lightweight",
                            "--im-network", "lightweight", "--run-name", "p", "--progress-interval", "1000"]
                           + (["--obs-norm-init-steps", "0"] if module is prnd else []))
     assert summary["parameters"] == expected

@@ -36,7 +36,7 @@ def setup(seed=0, **kw):
         logp = torch.log_softmax(logits, -1).gather(1, actions[:, None])[:, 0]
     b = {"obs": obs, "actions": actions, "logprobs": logp - torch.log(RATIOS), "advantages": ADV.clone(),
          "returns": v + torch.linspace(-1.0, 1.0, B), "values": v + torch.linspace(0.5, -0.5, B), "extra": None}
-    defaults = dict(update_epochs=1, minibatch_size=B, norm_adv=False, clip_coef=0.2, clip_vloss=False,
+    defaults = dict(update_epochs=1, num_minibatches=1, norm_adv=False, clip_coef=0.2, clip_vloss=False,
                     ent_coef=0.0, vf_coef=0.5, max_grad_norm=1e9, target_kl=None)
     args = pc.Args(**{**defaults, **kw})
     return agent, b, args
@@ -124,7 +124,7 @@ def test_the_entropy_bonus_is_subtracted_from_the_loss():
 
 
 def test_advantages_are_normalised_per_minibatch():
-    agent, b, args = setup(norm_adv=True, minibatch_size=4)
+    agent, b, args = setup(norm_adv=True, num_minibatches=2)
     opt = RecordingSGD(agent.parameters())
     np.random.seed(3)
     pc.ppo_update(agent, opt, args, b, "cpu")
@@ -143,7 +143,7 @@ def test_advantages_are_normalised_per_minibatch():
 
 @pytest.mark.parametrize("target_kl, steps", [(None, 3 * 2), (1e-3, 2), (10.0, 3 * 2)])
 def test_target_kl_stops_the_epochs_after_the_one_that_overshot(target_kl, steps):
-    agent, b, args = setup(update_epochs=3, minibatch_size=4, target_kl=target_kl)
+    agent, b, args = setup(update_epochs=3, num_minibatches=2, target_kl=target_kl)
     opt = RecordingSGD(agent.parameters())
     pc.ppo_update(agent, opt, args, b, "cpu")  # the ratios above give an approx KL of ~0.06
     assert len(opt.grads) == steps

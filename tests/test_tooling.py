@@ -16,7 +16,7 @@ import plots  # noqa: E402
 import run_grid  # noqa: E402
 import tables  # noqa: E402
 
-TINY = ["--num-envs", "4", "--num-steps", "32", "--minibatch-size", "64", "--progress-interval", "1000"]
+TINY = ["--num-envs", "4", "--num-steps", "32", "--num-minibatches", "2", "--progress-interval", "1000"]
 
 
 def write_grid(tmp_path, experiments, name="tiny"):
@@ -240,7 +240,8 @@ def test_chapter_5_grids_run_the_thesis_setup(name, steps, minibatch):
     assert runs
     for run in runs:
         f = _flag_values(run.flags)
-        assert (f["--num-envs"], f["--num-steps"], f["--minibatch-size"]) == ("1", steps, minibatch), run.flags
+        assert (f["--num-envs"], f["--num-steps"], f["--num-minibatches"]) == ("1", steps, "4"), run.flags
+        assert int(steps) // int(f["--num-minibatches"]) == int(minibatch)
         assert (f["--learning-rate"], f["--ent-coef"], f["--activation"]) == ("1e-4", "0.01", "tanh")
 
 
