@@ -17,8 +17,9 @@ Figs. 5.7, 5.9); xi, off-policy per PPO update, is logged (Fig. 5.6, Table 5.1).
 
 Where it differs from the thesis and RAPID's code (the why in docs/rapid_bebold.md): the PPO of
 ppo_bebold.py (16 x 128 steps, 16 minibatches of 128, lr 3e-4); the episodes of a rollout are
-ranked and cloned after its PPO update, not mid-rollout; BC has its own Adam. RAPID's original:
---num-envs 1 --num-steps 128 --num-minibatches 4 --learning-rate 1e-4
+ranked and cloned after its PPO update, not mid-rollout; BC has its own Adam (lr 1e-4, no clip,
+as the thesis's and RAPID's code). RAPID's original PPO: --num-envs 1 --num-steps 128
+--num-minibatches 4 --learning-rate 1e-4
 
 Usage:  python ppo_rapid_bebold.py --env MiniGrid-MultiRoom-N7-S8-v0
 Docs:   docs/rapid_bebold.md. Checks, checkpoints, signals, logging and evaluation are in the appendix.
@@ -63,6 +64,8 @@ class Args:
     bc_schedule: Literal["episode", "ratio"] = "episode"  # one off-policy update per episode, or --bc-ratio
     bc_updates_per_episode: int = 5  # BC gradient steps in one off-policy update
     bc_ratio: str = "1:1"  # on-policy:off-policy updates for --bc-schedule ratio, e.g. 1:1, 4:1, 10:1
+    bc_learning_rate: float = 1e-4  # BC's own Adam (the thesis's lr; --learning-rate is PPO's)
+    bc_max_grad_norm: Optional[float] = None  # clip BC's gradient norm (None: no clip, as RAPID's code)
 
     # PPO
     learning_rate: float = 3e-4  # the learning rate of the optimizer (thesis: 1e-4; docs/bebold.md)
@@ -462,15 +465,17 @@ def parse_ratio(text):
 
 
 def bc_update(agent, optimizer, buffer, batch_size, max_grad_norm, device):
-    """One behaviour-cloning step (Eq. 2.26): cross-entropy of pi(. | o) on the stored action."""
+    """One behaviour-cloning step (Eq. 2.26): cross-entropy of pi(. | o) on the stored action; the
+    gradient norm is clipped only with --bc-max-grad-norm. Returns (loss, gradient norm)."""
     obs, actions = buffer.sample(batch_size)
     logits, _ = agent(torch.from_numpy(obs).to(device).float())
     loss = nn.functional.cross_entropy(logits, torch.from_numpy(actions).to(device))
     optimizer.zero_grad()
     loss.backward()
-    nn.utils.clip_grad_norm_(agent.parameters(), max_grad_norm)
+    limit = float("inf") if max_grad_norm is None else max_grad_norm  # inf: measured, not clipped
+    norm = nn.utils.clip_grad_norm_(agent.parameters(), limit)
     optimizer.step()
-    return loss.item()
+    return loss.item(), norm.item()
 
 
 def level_hashes(args):
@@ -564,7 +569,7 @@ def train(args):
     batch_size = N * T
     agent = Agent(obs_shape, envs.single_action_space.n, args.network, activation=args.activation).to(device)
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps)
-    bc_optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps)
+    bc_optimizer = torch.optim.Adam(agent.parameters(), lr=args.bc_learning_rate, eps=args.adam_eps)
 
     bonus = IntrinsicBonus(N, args.im) if args.im != "none" else None
     buffer = RankingBuffer(args.buffer_size, obs_shape, (args.w0, args.w1, args.w2))
@@ -680,8 +685,9 @@ def train(args):
         # RAPID: rank the new episodes in, then behaviour cloning (off-policy) --------------------
         buffer.rank()
         offpolicy = bc_schedule(finished) if len(buffer) >= args.bc_batch_size else 0
-        bc_losses = [bc_update(agent, bc_optimizer, buffer, args.bc_batch_size, args.max_grad_norm, device)
-                     for _ in range(offpolicy * args.bc_updates_per_episode)]
+        bc = [bc_update(agent, bc_optimizer, buffer, args.bc_batch_size, args.bc_max_grad_norm, device)
+              for _ in range(offpolicy * args.bc_updates_per_episode)]
+        bc_losses, bc_norms = [loss for loss, _ in bc], [norm for _, norm in bc]
         totals["offpolicy"] += offpolicy
 
         # Logging ------------------------------------------------------------------------------
@@ -698,6 +704,7 @@ def train(args):
             **stats,
             "losses/explained_variance": explained_variance(values_buf.reshape(-1), returns.reshape(-1)),
             "losses/bc_loss": float(np.mean(bc_losses)) if bc_losses else float("nan"),
+            "losses/bc_grad_norm": float(np.mean(bc_norms)) if bc_norms else float("nan"),
             "rapid/offpolicy_updates": offpolicy,
             "rapid/bc_steps": len(bc_losses),
             "rapid/xi": totals["offpolicy"] / update,
@@ -718,6 +725,9 @@ def check_args(args):
     for name in ("w0", "w1", "w2"):
         if getattr(args, name) < 0:
             raise ConfigError(f"--{name} must not be negative, got {getattr(args, name)}")
+    for name in ("bc_learning_rate", "bc_max_grad_norm"):
+        if getattr(args, name) is not None and not getattr(args, name) > 0:
+            raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     for name in ("buffer_size", "bc_batch_size", "bc_updates_per_episode"):
         if getattr(args, name) <= 0:
             raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")

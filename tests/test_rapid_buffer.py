@@ -118,5 +118,31 @@ def test_bc_update_lowers_the_cross_entropy_on_the_buffer():
     rng = np.random.default_rng(0)
     buf.add(rng.integers(0, 10, size=(20, 7, 7, 3)), rng.integers(0, 7, size=20), ext_return=1.0)
     buf.rank()
-    losses = [pr.bc_update(agent, opt, buf, 32, 0.5, torch.device("cpu")) for _ in range(100)]
+    losses = [pr.bc_update(agent, opt, buf, 32, 0.5, torch.device("cpu"))[0] for _ in range(100)]
     assert losses[-1] < 0.5 * losses[0]
+
+
+@pytest.mark.parametrize("max_grad_norm", [None, 1e-3])
+def test_bc_clips_its_gradient_only_when_asked(max_grad_norm):
+    """RAPID's and the thesis's code do not clip BC's gradient (--bc-max-grad-norm None); with a
+    limit the step's gradient is scaled down to it. The norm returned is the one before clipping."""
+    import torch
+
+    torch.manual_seed(0)
+    np.random.seed(0)
+    agent = pr.Agent((7, 7, 3), 7, "lightweight")
+    buf = pr.RankingBuffer(100, (7, 7, 3), (1.0, 0.1, 0.001))
+    buf.add(np.random.default_rng(0).integers(0, 10, size=(20, 7, 7, 3)), np.arange(20) % 7, ext_return=1.0)
+    buf.rank()
+    seen = []
+
+    class Recording(torch.optim.SGD):
+        def step(self, closure=None):
+            seen.append(torch.sqrt(sum((p.grad ** 2).sum() for p in agent.parameters() if p.grad is not None)).item())
+            return super().step(closure)
+
+    _, norm = pr.bc_update(agent, Recording(agent.parameters(), lr=0.0), buf, 32, max_grad_norm, "cpu")
+    assert norm > 1e-2
+    assert seen[0] == pytest.approx(norm if max_grad_norm is None else max_grad_norm, rel=1e-4)
+    args = pr.Args()
+    assert (args.bc_learning_rate, args.bc_max_grad_norm, args.learning_rate) == (1e-4, None, 3e-4)
