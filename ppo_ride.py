@@ -164,7 +164,7 @@ def make_envs(args, run_dir, num_envs=None, capture_video=None):
 
 
 def eval_args(args):
-    return args  # evaluation is on new levels: every episode is one
+    return args  # chapter 4 trains on a new level every episode: evaluation needs no change
 
 
 # [/shared:make_env] -------------------------------------------------------------------------

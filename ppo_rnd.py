@@ -6,8 +6,8 @@ Thesis: A. Andres, "Intrinsic motivation for sample efficiency in RL" (2023), ch
     r_int_t = (1/K) sum_k (f_hat(x_{t+1})_k - f(x_{t+1})_k)^2                        RND
       x = clip((s - mu) / sigma, -5, 5)  (Eq. 3.7, --rnd-obs-norm; mu, sigma from random play,
           then every rollout's s')
-      r_int / sigma(G_int), G_t = gamma G_{t-1} + r_int_t per env, never reset  (Eq. 3.6, --int-reward-norm)
-      episodic scaling: ep / sqrt(N_ep(s')) (Eq. 4.4), first * 1[N_ep(s') == 1] (Eq. 4.5)
+      episodic scaling: ep / sqrt(N_ep(s')) (Eq. 4.4), first * 1[N_ep(s') == 1] (Eq. 4.5), then
+      / sigma(G_int), G_t = gamma G_{t-1} + r_int_t per env, never reset  (Eq. 3.6, --int-reward-norm)
     r_t = r_ext_t + beta_t * r_int_t, beta = 0.05, schedules as ppo_counts.py    (Eq. 2.25, Sec. 4.2.1)
 
 f is a fixed random network, f_hat a predictor of the same architecture (--im-network, Table 4.5)
@@ -166,7 +166,7 @@ def make_envs(args, run_dir, num_envs=None, capture_video=None):
 
 
 def eval_args(args):
-    return args  # evaluation is on new levels: every episode is one
+    return args  # chapter 4 trains on a new level every episode: evaluation needs no change
 
 
 # [/shared:make_env] -------------------------------------------------------------------------
@@ -533,7 +533,7 @@ def ppo_update(agent, optimizer, args, b, device):
 
 def train(args):
     run_dir, ckpt = open_run(args, resume_keys=("network", "im_network", "beta_schedule", "episodic_scaling",
-                                                "count_key", "int_reward_norm"))
+                                                "count_key", "int_reward_norm", "rnd_obs_norm"))
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)

@@ -96,6 +96,8 @@ def test_rnd_resume_carries_the_module_and_its_statistics_on(tmp_path, monkeypat
     assert after["return_norm"]["rms"]["count"] > ckpt["return_norm"]["rms"]["count"]
     assert not torch.equal(after["rnd"]["predictor.net.0.weight"], ckpt["rnd"]["predictor.net.0.weight"])
     assert run_main(prnd, first + ["--total-timesteps", "768", "--resume", str(path), "--im-network", "lightweight"]) == 2
+    # the input scaling of the checkpoint's networks depends on --rnd-obs-norm: a switch is refused
+    assert run_main(prnd, first + ["--total-timesteps", "768", "--resume", str(path), "--no-rnd-obs-norm"]) == 2
 
 
 def test_ride_resume_carries_the_bonus_normaliser_and_refuses_a_switch(tmp_path, monkeypatch):
