@@ -99,6 +99,36 @@ class Args:
 
 # [shared:env] -------------------------------------------------------------------------------
 # Identical in every MiniGrid script of this repo (tests/test_shared_blocks.py checks it).
+class FullStateKey(gym.Wrapper):
+    """Adds info["state_key"] (--count-key grid): the full grid, the agent's position and
+    direction and the carried object, as bytes."""
+
+    def _key(self):
+        env = self.env.unwrapped
+        carrying = env.carrying.encode() if env.carrying is not None else (0, 0, 0)
+        pose = np.array([*env.agent_pos, env.agent_dir, *carrying], np.uint8)
+        return env.grid.encode().tobytes() + pose.tobytes()
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        info["state_key"] = self._key()
+        return obs, info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        info["state_key"] = self._key()
+        return obs, reward, terminated, truncated, info
+
+
+def state_keys(args, real_next_obs, final_infos, infos):
+    """The count key of each env's real s': its 7x7x3 view, or with --count-key grid its full grid
+    state (from final_info where the episode ended, not the reset state's)."""
+    if args.count_key == "grid":
+        return [fi["state_key"] if fi is not None else infos["state_key"][i]
+                for i, fi in enumerate(final_infos)]
+    return [o.tobytes() for o in real_next_obs]
+
+
 def env_seeds(seed, num_envs, offset=0):
     """Env i gets seed + 10000 * i (as the thesis's code); offset moves a resumed run to new levels."""
     return [seed + 10000 * i + offset for i in range(num_envs)]
@@ -317,9 +347,10 @@ class BeBoldBonus:
 
 # [shared:ppo] -------------------------------------------------------------------------------
 def compute_gae(rewards, values, dones, bootstrap, next_value, gamma, gae_lambda):
-    """GAE (Eq. 2.18) over a (T, N) rollout. dones[t]: the episode ended with step t; bootstrap[t]:
-    V(real last obs) where it was a truncation, else 0 (a terminal is not bootstrapped);
-    next_value: V(s_T). Returns (advantages, returns), both (T, N) float32."""
+    """GAE (Eq. 2.18) over a (T, N) rollout. dones[t]: the episode ended with step t (CleanRL's
+    ppo.py reads dones[t + 1] instead); bootstrap[t]: V(real last obs) where it was a truncation,
+    else 0 (a terminal is not bootstrapped; ppo.py bootstraps neither); next_value: V(s_T).
+    Returns (advantages, returns), both (T, N) float32."""
     T = rewards.shape[0]
     advantages = np.zeros_like(rewards, dtype=np.float32)
     last = np.zeros(rewards.shape[1], dtype=np.float32)
@@ -437,12 +468,10 @@ def train(args):
             r_ext_buf[step] = reward
             dones_buf[step] = done
             # BeBold: from s to the real s'; an episode that ended starts from its reset state
+            keys = state_keys(args, real_next_obs, final_infos, infos)
             if args.count_key == "grid":
                 reset_keys = infos["state_key"]
-                keys = [fi["state_key"] if fi is not None else reset_keys[i]
-                        for i, fi in enumerate(final_infos)]
             else:
-                keys = [o.tobytes() for o in real_next_obs]
                 reset_keys = [o.tobytes() if d else None for o, d in zip(next_obs, done)]
             r_int_buf[step] = bebold(keys, done, reset_keys)
 
@@ -511,25 +540,6 @@ OPTIMAL_RETURNS = {  # median return of an optimal policy over levels (thesis Se
 }
 
 
-class FullStateKey(gym.Wrapper):
-    """Adds info["state_key"] (--count-key grid): the full grid, the agent's position and
-    direction and the carried object, as bytes."""
-
-    def _key(self):
-        env = self.env.unwrapped
-        carrying = env.carrying.encode() if env.carrying is not None else (0, 0, 0)
-        pose = np.array([*env.agent_pos, env.agent_dir, *carrying], np.uint8)
-        return env.grid.encode().tobytes() + pose.tobytes()
-
-    def reset(self, **kwargs):
-        obs, info = self.env.reset(**kwargs)
-        info["state_key"] = self._key()
-        return obs, info
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        info["state_key"] = self._key()
-        return obs, reward, terminated, truncated, info
 
 
 class ConfigError(Exception):

@@ -73,7 +73,7 @@ class Args:
     gae_lambda: float = 0.95  # the lambda of the generalized advantage estimation
     num_minibatches: int = 8  # minibatches per epoch (must divide num_envs * num_steps; 8 of 256 here)
     update_epochs: int = 4  # the K epochs to update the policy
-    norm_adv: bool = False  # if toggled, advantages are normalised per minibatch
+    norm_adv: bool = False  # normalise advantages per minibatch (off: the thesis's ch. 4; CleanRL: on)
     clip_coef: float = 0.2  # the surrogate clipping coefficient
     clip_vloss: bool = False  # if toggled, the value loss is clipped as in the PPO paper
     ent_coef: float = 0.0005  # coefficient of the entropy bonus
@@ -110,6 +110,36 @@ class Args:
 
 # [shared:env] -------------------------------------------------------------------------------
 # Identical in every MiniGrid script of this repo (tests/test_shared_blocks.py checks it).
+class FullStateKey(gym.Wrapper):
+    """Adds info["state_key"] (--count-key grid): the full grid, the agent's position and
+    direction and the carried object, as bytes."""
+
+    def _key(self):
+        env = self.env.unwrapped
+        carrying = env.carrying.encode() if env.carrying is not None else (0, 0, 0)
+        pose = np.array([*env.agent_pos, env.agent_dir, *carrying], np.uint8)
+        return env.grid.encode().tobytes() + pose.tobytes()
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        info["state_key"] = self._key()
+        return obs, info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        info["state_key"] = self._key()
+        return obs, reward, terminated, truncated, info
+
+
+def state_keys(args, real_next_obs, final_infos, infos):
+    """The count key of each env's real s': its 7x7x3 view, or with --count-key grid its full grid
+    state (from final_info where the episode ended, not the reset state's)."""
+    if args.count_key == "grid":
+        return [fi["state_key"] if fi is not None else infos["state_key"][i]
+                for i, fi in enumerate(final_infos)]
+    return [o.tobytes() for o in real_next_obs]
+
+
 def env_seeds(seed, num_envs, offset=0):
     """Env i gets seed + 10000 * i (as the thesis's code); offset moves a resumed run to new levels."""
     return [seed + 10000 * i + offset for i in range(num_envs)]
@@ -469,9 +499,10 @@ def combine_rewards(r_ext, r_int, beta, divide_by_one_plus_beta=False):
 
 # [shared:ppo_ngu] ---------------------------------------------------------------------------
 def compute_gae(rewards, values, dones, bootstrap, next_value, gamma, gae_lambda):
-    """GAE (Eq. 2.18) over a (T, N) rollout. dones[t]: the episode ended with step t; bootstrap[t]:
-    V(real last obs) where it was a truncation, else 0 (a terminal is not bootstrapped);
-    next_value: V(s_T). Returns (advantages, returns), both (T, N) float32."""
+    """GAE (Eq. 2.18) over a (T, N) rollout. dones[t]: the episode ended with step t (CleanRL's
+    ppo.py reads dones[t + 1] instead); bootstrap[t]: V(real last obs) where it was a truncation,
+    else 0 (a terminal is not bootstrapped; ppo.py bootstraps neither); next_value: V(s_T).
+    Returns (advantages, returns), both (T, N) float32."""
     T = rewards.shape[0]
     advantages = np.zeros_like(rewards, dtype=np.float32)
     last = np.zeros(rewards.shape[1], dtype=np.float32)
@@ -610,12 +641,7 @@ def train(args):
             r_ext_buf[step] = reward
             dones_buf[step] = done
             # The episodic factor of the real s' (the last observation where an episode ended)
-            if args.count_key == "grid":
-                keys = [fi["state_key"] if fi is not None else infos["state_key"][i]
-                        for i, fi in enumerate(final_infos)]
-            else:
-                keys = [o.tobytes() for o in real_next_obs]
-            scale_buf[step] = episodic(keys, done)
+            scale_buf[step] = episodic(state_keys(args, real_next_obs, final_infos, infos), done)
 
             trunc_only = np.logical_and(truncated, np.logical_not(terminated))
             if trunc_only.any():
@@ -721,25 +747,6 @@ OPTIMAL_RETURNS = {  # median return of an optimal policy over levels (thesis Se
 }
 
 
-class FullStateKey(gym.Wrapper):
-    """Adds info["state_key"] (--count-key grid): the full grid, the agent's position and
-    direction and the carried object, as bytes."""
-
-    def _key(self):
-        env = self.env.unwrapped
-        carrying = env.carrying.encode() if env.carrying is not None else (0, 0, 0)
-        pose = np.array([*env.agent_pos, env.agent_dir, *carrying], np.uint8)
-        return env.grid.encode().tobytes() + pose.tobytes()
-
-    def reset(self, **kwargs):
-        obs, info = self.env.reset(**kwargs)
-        info["state_key"] = self._key()
-        return obs, info
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        info["state_key"] = self._key()
-        return obs, reward, terminated, truncated, info
 
 
 class ConfigError(Exception):
