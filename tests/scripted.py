@@ -31,17 +31,17 @@ def decode(obs):
     return int(o[0, 0, 1]), int(o[0, 0, 0])
 
 
-class ScriptedEnv(gym.Env):
-    def __init__(self, episodes, tag):
+class Scripted(gym.Env):
+    """Plays a list of episodes (cycled) and logs the actions it was given; a subclass says what
+    a state looks like (_out), which list holds the episode's states (path) and what a step pays."""
+
+    path = "states"
+
+    def __init__(self, episodes, tag, observation_space, n_actions):
         self.episodes, self.tag = episodes, tag
-        self.observation_space = gym.spaces.Box(0, 255, (7, 7, 3), np.uint8)
-        self.action_space = gym.spaces.Discrete(7)
+        self.observation_space, self.action_space = observation_space, gym.spaces.Discrete(n_actions)
         self.actions = []  # every action this env was given, in order
         self.n_episode = -1
-
-    def _out(self):
-        s = self.ep["states"][self.t]
-        return view(s, self.tag), {"level": self.ep["level"], "state_key": bytes([self.tag, s, 99])}
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
@@ -54,9 +54,21 @@ class ScriptedEnv(gym.Env):
         self.actions.append(int(action))
         self.t += 1
         obs, info = self._out()
-        end = self.t == len(self.ep["states"]) - 1
-        r = self.ep["rewards"][self.t - 1]
-        return obs, r, end and self.ep["end"] == "terminal", end and self.ep["end"] == "truncated", info
+        end = self.t == len(self.ep[self.path]) - 1
+        terminal = end and self.ep["end"] == "terminal"
+        return obs, self._reward(terminal), terminal, end and self.ep["end"] == "truncated", info
+
+
+class ScriptedEnv(Scripted):
+    def __init__(self, episodes, tag):
+        super().__init__(episodes, tag, gym.spaces.Box(0, 255, (7, 7, 3), np.uint8), 7)
+
+    def _out(self):
+        s = self.ep["states"][self.t]
+        return view(s, self.tag), {"level": self.ep["level"], "state_key": bytes([self.tag, s, 99])}
+
+    def _reward(self, terminal):
+        return self.ep["rewards"][self.t - 1]
 
 
 def timeline(episodes, steps):
@@ -137,31 +149,17 @@ def doom_episode(cells, end="terminal", special=(), shortcut=()):
     return {"cells": list(cells), "end": end, "special": set(special), "shortcut": set(shortcut)}
 
 
-class ScriptedDoom(gym.Env):
-    def __init__(self, episodes, tag, n_actions):
-        self.episodes, self.tag = episodes, tag
-        self.observation_space = gym.spaces.Box(0.0, 1.0, (4, 42, 42), np.float32)
-        self.action_space = gym.spaces.Discrete(n_actions)
-        self.actions = []
-        self.n_episode = -1
+class ScriptedDoom(Scripted):
+    path = "cells"
 
-    def _out(self, special=False, shortcut=False):
+    def __init__(self, episodes, tag, n_actions):
+        super().__init__(episodes, tag, gym.spaces.Box(0.0, 1.0, (4, 42, 42), np.float32), n_actions)
+
+    def _out(self):
         cx, cy = self.ep["cells"][self.t]
         x, y = 160.0 + 32 * cx + 16, -704.0 + 32 * cy + 16  # ph.cell_of's origin
         return frames(10 * self.n_episode % 50 + self.t, self.tag), {
-            "x": x, "y": y, "shortcut": shortcut, "special": special}
+            "x": x, "y": y, "shortcut": self.t in self.ep["shortcut"], "special": self.t in self.ep["special"]}
 
-    def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
-        self.n_episode += 1
-        self.ep = self.episodes[self.n_episode % len(self.episodes)]
-        self.t = 0
-        return self._out()
-
-    def step(self, action):
-        self.actions.append(int(action))
-        self.t += 1
-        obs, info = self._out(self.t in self.ep["special"], self.t in self.ep["shortcut"])
-        end = self.t == len(self.ep["cells"]) - 1
-        terminal = end and self.ep["end"] == "terminal"
-        return obs, 1.0 if terminal else 0.0, terminal, end and self.ep["end"] == "truncated", info
+    def _reward(self, terminal):
+        return 1.0 if terminal else 0.0  # the goal

@@ -147,6 +147,9 @@ def test_rapid_resume_carries_the_buffer_on(tmp_path, monkeypatch):
     n_episodes = ckpt["buffer"]["next_episode"]
     assert n_episodes > 0 and len(ckpt["buffer"]["actions"]) > 0
     assert len(ckpt["bc_optimizer"]["state"]) > 0
+    # BC's own Adam at --bc-learning-rate (the thesis's 1e-4), PPO's at --learning-rate
+    assert ckpt["bc_optimizer"]["param_groups"][0]["lr"] == 1e-4
+    assert ckpt["optimizer"]["param_groups"][0]["lr"] == 3e-4
     run_main(pr, first + ["--total-timesteps", "512", "--resume", str(path)])
     after = pr.load_checkpoint(path)
     assert after["update"] == 4 and after["buffer"]["next_episode"] > n_episodes
@@ -163,16 +166,20 @@ def test_the_original_single_env_rollout(module, tmp_path, monkeypatch):
     summary = run_main(module, argv + (["--bc-batch-size", "8"] if module is pr else []))
     config = json.loads((tmp_path / "runs" / "one" / "config.json").read_text())
     assert config["num_minibatches"] == 4 and config["learning_rate"] == 1e-4 and summary["global_step"] == 256
-    sizes = []
+    steps = []
     real = module.ppo_update
 
-    def spy(agent, optimizer, args, b, device):
-        sizes.append(b["obs"].shape[0] // args.num_minibatches)
-        return real(agent, optimizer, args, b, device)
+    def spy(agent, optimizer, args, b, device):  # count the optimiser's steps in each PPO update
+        count, step = [0], optimizer.step
+        optimizer.step = lambda *a, **k: (count.__setitem__(0, count[0] + 1), step(*a, **k))[1]
+        out = real(agent, optimizer, args, b, device)
+        optimizer.step = step
+        steps.append((b["obs"].shape[0], count[0]))
+        return out
 
     monkeypatch.setattr(module, "ppo_update", spy)
     run_main(module, argv + ["--run-name", "mb"] + (["--bc-batch-size", "8"] if module is pr else []))
-    assert sizes == [32, 32]  # the thesis's 4 minibatches of 32
+    assert steps == [(128, 4 * 4), (128, 4 * 4)]  # 4 epochs of the thesis's 4 minibatches of 32
 
 
 @pytest.mark.parametrize("module", [pb, pr])
@@ -187,6 +194,7 @@ def test_default_minibatch_and_learning_rate(module):
     ["--im", "none"],
     ["--im", "counts", "--w0", "0", "--w2", "0.01"],
     ["--im", "counts-first", "--count-key", "grid", "--num-levels", "2"],
+    ["--im", "none", "--bc-max-grad-norm", "0.5", "--bc-learning-rate", "3e-4"],  # BC as before Dec 15 2026
 ])
 def test_rapid_options_run(extra, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
@@ -199,6 +207,7 @@ def test_rapid_options_run(extra, tmp_path, monkeypatch):
         assert rows[0]["charts/intrinsic_reward"] > 0
     if "--w0" in extra:
         assert rows[-1]["rapid/w0_S_ext"] == 0.0
+    assert any(r["losses/bc_grad_norm"] > 0 for r in rows)  # the BC steps' gradient norm is logged
 
 
 @pytest.mark.parametrize("module", [pb, pr])
@@ -209,5 +218,14 @@ def test_tanh_activation_of_the_lightweight_mlps(module, tmp_path, monkeypatch):
     assert torch.nn.Tanh in kinds and torch.nn.ReLU not in kinds
     assert torch.nn.ReLU in {type(m) for m in module.Agent((7, 7, 3), 7, "lightweight").modules()}
     monkeypatch.chdir(tmp_path)
+    built = []
+    real_init = module.Agent.__init__
+
+    def init(self, *a, **k):
+        real_init(self, *a, **k)
+        built.append({type(m) for m in self.modules()})
+
+    monkeypatch.setattr(module.Agent, "__init__", init)
     args = SMALL + ["--run-name", "t", "--activation", "tanh"] + (["--bc-batch-size", "8"] if module is pr else [])
     assert run_main(module, args)["global_step"] == 512
+    assert torch.nn.Tanh in built[0] and torch.nn.ReLU not in built[0]  # the flag reached the network
