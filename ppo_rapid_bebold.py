@@ -26,6 +26,7 @@ Docs:   docs/rapid_bebold.md. Checks, checkpoints, signals, logging and evaluati
 """
 
 import difflib
+import importlib
 import json
 import math
 import os
@@ -634,7 +635,7 @@ def train(args):
     if bonus is not None:  # BeBold counts the first state of every episode (s_t of its first step)
         for i in range(N):
             bonus.start(i, infos["state_key"][i] if args.count_key == "grid" else next_obs[i].tobytes())
-    while update < num_updates and not run.stopped():
+    while update < num_updates and not run.stop:
         update += 1
         if args.anneal_lr:
             optimizer.param_groups[0]["lr"] = (1.0 - (update - 1.0) / num_updates) * args.learning_rate
@@ -721,8 +722,6 @@ def train(args):
 
         # Logging ------------------------------------------------------------------------------
         run.log(global_step, update, num_updates, {
-            "update": update,
-            **run.episode_metrics(),
             "charts/learning_rate": optimizer.param_groups[0]["lr"],
             "charts/intrinsic_reward": float(r_int_buf.mean()),
             "charts/extrinsic_reward": float(r_ext_buf.mean()),
@@ -774,8 +773,9 @@ OPTIMAL_RETURNS = {  # median return of an optimal policy over levels (thesis Se
     "MiniGrid-MultiRoom-N7-S8-v0": 0.65, "MiniGrid-KeyCorridorS3R3-v0": 0.9,
     "MiniGrid-KeyCorridorS4R3-v0": 0.9, "MiniGrid-ObstructedMaze-2Dlh-v0": 0.95,
 }
-
-
+POSITIVE = ("num_envs", "num_steps", "num_minibatches", "update_epochs", "total_timesteps", "checkpoint_interval",
+            "learning_rate", "adam_eps", "progress_interval", "target_kl", "optimal_return")
+NOT_NEGATIVE = ("ent_coef", "vf_coef", "clip_coef", "max_grad_norm", "beta", "eval_episodes", "torch_threads")
 
 
 class ConfigError(Exception):
@@ -803,20 +803,12 @@ def check_common_args(args):
         raise ConfigError(f"unknown env id '{args.env_id}'{hint}")
     if not str(gym.registry[args.env_id].entry_point).startswith("minigrid"):
         raise ConfigError(f"'{args.env_id}' is not a MiniGrid env; this script needs the 7x7x3 MiniGrid view")
-    for name in ("num_envs", "num_steps", "num_minibatches", "update_epochs", "total_timesteps",
-                 "checkpoint_interval", "learning_rate", "adam_eps", "progress_interval"):
-        if not getattr(args, name) > 0:
-            raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    for name in ("ent_coef", "vf_coef", "clip_coef", "max_grad_norm", "beta", "eval_episodes",
-                 "torch_threads"):
-        if getattr(args, name) < 0:
-            raise ConfigError(f"--{name.replace('_', '-')} must not be negative, got {getattr(args, name)}")
-    for name in ("gamma", "gae_lambda"):
-        if not 0.0 <= getattr(args, name) <= 1.0:
-            raise ConfigError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
-    for name in ("target_kl", "optimal_return"):
-        if getattr(args, name) is not None and getattr(args, name) <= 0:
-            raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    rules = (("must be positive", lambda v: v > 0, POSITIVE), ("must not be negative", lambda v: v >= 0, NOT_NEGATIVE),
+             ("must be in [0, 1]", lambda v: 0.0 <= v <= 1.0, ("gamma", "gae_lambda")))
+    for what, ok, names in rules:
+        for name in names:  # None: the option is unset
+            if getattr(args, name) is not None and not ok(getattr(args, name)):
+                raise ConfigError(f"--{name.replace('_', '-')} {what}, got {getattr(args, name)}")
     batch_size = args.num_envs * args.num_steps
     if batch_size % args.num_minibatches != 0:
         raise ConfigError(f"num_envs * num_steps = {batch_size} is not divisible by "
@@ -826,17 +818,13 @@ def check_common_args(args):
                           f"(num_envs * num_steps = {batch_size})")
     if args.resume is not None and not os.path.isfile(args.resume):
         raise ConfigError(f"--resume: no checkpoint file at '{args.resume}'")
-    if args.capture_video:
+    for flag, package in (("capture_video", "moviepy"), ("track", "wandb")):  # RecordVideo needs moviepy
         try:
-            import moviepy  # noqa: F401  (RecordVideo needs it to write the files)
+            if getattr(args, flag):
+                importlib.import_module(package)
         except ImportError:
-            raise ConfigError("--capture-video needs the optional package moviepy: "
-                              "pip install moviepy") from None
-    if args.track:
-        try:
-            import wandb  # noqa: F401
-        except ImportError:
-            raise ConfigError("--track needs wandb: pip install wandb") from None
+            raise ConfigError(f"--{flag.replace('_', '-')} needs the optional package {package}: "
+                              f"pip install {package}") from None
 
 
 def _replace(args, **changes):
@@ -862,12 +850,10 @@ def open_run(args, resume_keys):
 
 
 class Run:
-    """All that the loop hands off. Episode returns and frames to the optimal return (thesis Tables
-    4.2-4.5: the first step whose 100-episode mean reaches it, full windows only); metrics.jsonl
-    (one line per update, the same for the same seed on CPU) and timing.jsonl (wall-clock); wandb;
-    the progress line; checkpoints of `state` (objects with state_dict/load_state_dict, or dicts
-    updated in place) and the RNGs, restored here on --resume; Ctrl-C/SIGTERM stop after the
-    update; at the end evaluation and summary.json."""
+    """All that the loop hands off: episode returns and frames to the optimal return; metrics.jsonl
+    (the same for the same seed on CPU) and timing.jsonl (wall clock); wandb; the progress line;
+    checkpoints of `state` (objects with state_dict/load_state_dict, or dicts updated in place) and
+    the RNGs, restored on --resume; Ctrl-C/SIGTERM stop after the update; evaluation, summary.json."""
 
     def __init__(self, args, run_dir, ckpt, **state):
         self.args, self.run_dir, self.state = args, run_dir, state
@@ -882,17 +868,15 @@ class Run:
             random.setstate(ckpt["rng"]["python"])
             np.random.set_state(ckpt["rng"]["numpy"])
             torch.set_rng_state(ckpt["rng"]["torch"])
-        mode = "a" if ckpt is not None else "w"
-        self.metrics = open(os.path.join(run_dir, "metrics.jsonl"), mode)
-        self.timing = open(os.path.join(run_dir, "timing.jsonl"), mode)
+        self.files = {name: open(os.path.join(run_dir, name + ".jsonl"), "a" if ckpt else "w")
+                      for name in ("metrics", "timing")}
         self.wandb = None
         if args.track:
             import wandb
 
             name = os.path.basename(run_dir)
-            self.wandb = wandb.init(project=args.wandb_project_name, entity=args.wandb_entity,
-                                    config=vars(args), name=name, dir=run_dir, resume="allow",
-                                    id=name.replace("/", "_")[-128:])
+            self.wandb = wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, config=vars(args),
+                                    name=name, dir=run_dir, resume="allow", id=name.replace("/", "_")[-128:])
         self.stop, self.last_progress = False, 0.0
         self.old_handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         self.start_step, self.start_time = self.global_step, time.time()
@@ -903,45 +887,36 @@ class Run:
         self.stop = True
         print(f"signal {signum}: stopping after this update", flush=True)
 
-    def stopped(self):
-        return self.stop
-
     def episodes_ended(self, final_infos, global_step):
         for fi in final_infos:
             if fi is not None and "episode" in fi:
                 self.tracker.add(fi["episode"]["r"], fi["episode"]["l"], global_step)
 
-    def episode_metrics(self):
-        t = self.tracker
-        return {"charts/episodic_return": t.mean_return(), "charts/episodic_length": t.mean_length(),
-                "charts/episodes": t.episodes}
-
     def sps(self):
         return (self.global_step - self.start_step) / max(time.time() - self.start_time, 1e-9)
 
     def write(self, metrics, timing):
-        self.metrics.write(json.dumps({"global_step": self.global_step, **metrics}) + "\n")
-        self.metrics.flush()
-        self.timing.write(json.dumps({"global_step": self.global_step, **timing}) + "\n")
-        self.timing.flush()
+        for name, row in (("metrics", metrics), ("timing", timing)):
+            self.files[name].write(json.dumps({"global_step": self.global_step, **row}) + "\n")
+            self.files[name].flush()
         if self.wandb is not None:
             self.wandb.log({**metrics, **timing}, step=self.global_step)
 
     def log(self, global_step, update, num_updates, metrics):
-        self.global_step, self.update = global_step, update
-        sps, total = self.sps(), self.args.total_timesteps
-        self.write(metrics, {"charts/SPS": sps, "time/elapsed_s": time.time() - self.start_time})
+        """One update's metrics, after its number and the episode statistics."""
+        self.global_step, self.update, t = global_step, update, self.tracker
+        self.write({"update": update, "charts/episodic_return": t.mean_return(),
+                    "charts/episodic_length": t.mean_length(), "charts/episodes": t.episodes, **metrics},
+                   {"charts/SPS": self.sps(), "time/elapsed_s": time.time() - self.start_time})
         if update == num_updates or time.time() - self.last_progress >= self.args.progress_interval:
-            self.last_progress = time.time()
-            eta = int((total - global_step) / max(sps, 1e-9))
-            print(f"[{100.0 * global_step / total:5.1f}%] step {global_step:,}/{total:,} | {sps:,.0f} SPS"
-                  f" | ETA {eta // 60}m{eta % 60:02d}s | return {self.tracker.mean_return():.3f}", flush=True)
+            self.last_progress, total = time.time(), self.args.total_timesteps
+            print(f"[{100.0 * global_step / total:5.1f}%] step {global_step:,}/{total:,} | {self.sps():,.0f} SPS"
+                  f" | return {t.mean_return():.3f}", flush=True)
         if self.args.save_model and (update % self.args.checkpoint_interval == 0 or update == num_updates):
             self.checkpoint()
 
     def checkpoint(self):
-        state = {name: obj.state_dict() if hasattr(obj, "state_dict") else obj
-                 for name, obj in self.state.items()}
+        state = {name: obj.state_dict() if hasattr(obj, "state_dict") else obj for name, obj in self.state.items()}
         rng = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
         save_checkpoint(os.path.join(self.run_dir, "checkpoint.pt"), {
             "args": vars(self.args), "global_step": self.global_step, "update": self.update, **state,
@@ -968,34 +943,30 @@ class Run:
         }
         with open(os.path.join(self.run_dir, "summary.json"), "w") as f:
             json.dump(summary, f, indent=2)
-        self.metrics.close()
-        self.timing.close()
+        for f in self.files.values():
+            f.close()
         if self.wandb is not None:
-            for k, v in summary.items():
-                if isinstance(v, (int, float)) or v is None:
-                    self.wandb.summary[k] = v
+            self.wandb.summary.update({k: v for k, v in summary.items() if isinstance(v, (int, float, type(None)))})
             self.wandb.finish()
         return summary
 
 
 class OptimalTracker:
-    """Frames to optimal (thesis Tables 4.2-4.5): the first global step at which the mean
-    extrinsic return over the last 100 episodes reaches the optimal return, and 95% of it.
-    Only full windows of 100 episodes count, so a few lucky early episodes do not."""
+    """Frames to optimal (thesis Tables 4.2-4.5): the first global step at which the mean extrinsic
+    return of the last 100 episodes reaches the optimal return, and 95% of it. Only full windows
+    count, so a few lucky early episodes do not."""
 
     def __init__(self, optimal_return, window=100):
-        self.optimal = optimal_return
-        self.returns = deque(maxlen=window)
-        self.lengths = deque(maxlen=window)
-        self.frames_to_optimal = None
-        self.frames_to_95 = None
+        self.optimal, self.window = optimal_return, window
+        self.returns, self.lengths = deque(maxlen=window), deque(maxlen=window)
+        self.frames_to_optimal = self.frames_to_95 = None
         self.episodes = 0
 
     def add(self, ret, length, global_step):
         self.returns.append(float(ret))
         self.lengths.append(int(length))
         self.episodes += 1
-        if self.optimal is None or len(self.returns) < self.returns.maxlen:
+        if self.optimal is None or len(self.returns) < self.window:
             return
         mean = sum(self.returns) / len(self.returns)
         if self.frames_to_95 is None and mean >= 0.95 * self.optimal:
@@ -1013,8 +984,8 @@ class OptimalTracker:
         return dict(vars(self), returns=list(self.returns), lengths=list(self.lengths))
 
     def load_state_dict(self, state):
-        for k, v in state.items():
-            setattr(self, k, deque(v, maxlen=100) if k in ("returns", "lengths") else v)
+        self.__dict__.update(state)
+        self.returns, self.lengths = deque(state["returns"], maxlen=100), deque(state["lengths"], maxlen=100)
 
 
 def evaluate(policy, args, run_dir, device, n_episodes):
@@ -1027,9 +998,8 @@ def evaluate(policy, args, run_dir, device, n_episodes):
     returns, lengths = [], []
     while len(returns) < n_episodes:
         with torch.inference_mode():
-            logits = policy(torch.as_tensor(obs, device=device).float())
-            action = torch.distributions.Categorical(logits=logits).sample()
-        obs, _, terminated, truncated, infos = envs.step(action.cpu().numpy())
+            action = torch.distributions.Categorical(logits=policy(torch.as_tensor(obs, device=device).float()))
+        obs, _, terminated, truncated, infos = envs.step(action.sample().cpu().numpy())
         for i, fi in enumerate(split_autoreset(obs, terminated, truncated, infos)[1]):
             if fi is not None and "episode" in fi and share[i] > 0:
                 share[i] -= 1

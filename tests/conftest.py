@@ -32,14 +32,5 @@ def assert_one_line_error(module, argv, message, capsys, monkeypatch):
 
 
 def hide_module(monkeypatch, module_name):
-    """Make `import module_name` fail, as if the optional package were not installed."""
-    import builtins
-
-    real_import = builtins.__import__
-
-    def fake_import(name, *a, **k):
-        if name == module_name:
-            raise ImportError(name)
-        return real_import(name, *a, **k)
-
-    monkeypatch.setattr(builtins, "__import__", fake_import)
+    """Make importing module_name fail (both `import` and importlib), as if it were not installed."""
+    monkeypatch.setitem(sys.modules, module_name, None)
