@@ -183,6 +183,25 @@ SPECIAL = {1: [1, 0, 0, 1], 2: [1, 0, 0, 1], 3: [0, 0, 0, 1]}
 N_UNION = 5
 
 
+def bilinear_matrix(n_out, n_in):
+    """(n_out, n_in) matrix M: M @ v resizes v bilinearly, pixel centres aligned as OpenCV's
+    INTER_LINEAR (source x = (i + 0.5) n_in / n_out - 0.5, clamped to the edges)."""
+    x = np.clip((np.arange(n_out) + 0.5) * n_in / n_out - 0.5, 0, n_in - 1)
+    x0 = np.floor(x).astype(np.int64)
+    x1, w = np.minimum(x0 + 1, n_in - 1), (x - x0).astype(np.float32)
+    m = np.zeros((n_out, n_in), np.float32)
+    np.add.at(m, (np.arange(n_out), x0), 1 - w)
+    np.add.at(m, (np.arange(n_out), x1), w)
+    return m
+
+
+def resize_matrices(size):
+    """rows (size, 120), cols (160, size): rows @ screen @ cols resizes the 120x160 screen to 84x84
+    and then to size x size, bilinearly, as the thesis's code (nearest neighbour drops thin walls)."""
+    return (bilinear_matrix(size, 84) @ bilinear_matrix(84, 120),
+            (bilinear_matrix(size, 84) @ bilinear_matrix(84, 160)).T)
+
+
 class MyWayHome(gym.Env):
     """One agent in one game. info: x, y (after the step), shortcut (inside the low/door section),
     special (this step cannot be reproduced by the non-skilled agent: Setups 1, 2 inside the low
@@ -216,15 +235,14 @@ class MyWayHome(gym.Env):
         game.add_game_args("+vid_forcesurface 1")
         game.init()
         self.game = game
-        self.rows = np.linspace(0, 119, size).round().astype(np.int64)
-        self.cols = np.linspace(0, 159, size).round().astype(np.int64)
+        self.rows, self.cols = resize_matrices(size)
         self.last = (np.zeros((size, size), np.float32), 0.0, 0.0, 0.0)
 
     def _read(self):
         state = self.game.get_state()
         if self.render_mode == "rgb_array":
             self.screen = state.screen_buffer
-        frame = state.screen_buffer[np.ix_(self.rows, self.cols)].astype(np.float32) / 255.0
+        frame = self.rows @ state.screen_buffer.astype(np.float32) @ self.cols / 255.0
         x, y = state.game_variables[:2]
         door = state.sectors[len(state.sectors) - 2].ceiling_height if state.sectors else 0.0
         self.last = (frame, float(x), float(y), float(door))

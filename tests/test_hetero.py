@@ -52,6 +52,23 @@ def game_at(tmp_path):
         env.close()
 
 
+def test_bilinear_matrix_by_hand():
+    assert np.allclose(ph.bilinear_matrix(2, 4), [[0.5, 0.5, 0, 0], [0, 0, 0.5, 0.5]])
+    assert np.allclose(ph.bilinear_matrix(3, 2), [[1, 0], [0.5, 0.5], [0, 1]])
+
+
+def test_frames_are_resized_bilinearly_so_a_thin_wall_is_never_dropped(game_at):
+    rows, cols = ph.resize_matrices(42)
+    assert np.allclose(rows @ np.full((120, 160), 7.0) @ cols, 7.0)  # weights sum to 1
+    for c in range(160):  # a 1-pixel vertical line anywhere stays visible (nearest keeps 42 of 160)
+        screen = np.zeros((120, 160), np.float32)
+        screen[:, c] = 1.0
+        assert (rows @ screen @ cols).max() > 0.02, c
+    env = game_at(3, True, 544, -672, 90)  # the frames the agents get are made that way
+    frame = env._read()[0]
+    assert np.allclose(frame, rows @ env.game.get_state().screen_buffer.astype(np.float32) @ cols / 255.0)
+
+
 @pytest.mark.parametrize("setup", [1, 2, 3])
 def test_every_sidedef_is_used_once(setup, tmp_path):
     m = ph.build_map(str(tmp_path / "m.wad"), setup, "dense")
