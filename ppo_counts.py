@@ -14,8 +14,9 @@ within the episode (cleared when it ends); the reset observation is not counted.
 learns the combined return with one GAE (Eq. 2.18); clipped PPO (Eq. 2.22).
 
 PPO defaults are the thesis's ch. 4 values: 16 envs x 128 steps, 4 epochs, minibatch 256, lr 1e-4,
-gamma 0.99, lambda 0.95, clip 0.2, c1 0.5, c2 0.0005, grad norm 0.5. Where this file differs from
-the thesis's code (the why in docs/counts.md):
+gamma 0.99, lambda 0.95, clip 0.2, c2 0.0005, grad norm 0.5. Where this file differs from the
+thesis and its code (the why in docs/counts.md):
+- the value-loss weight c1 (Eq. 2.22) is 0.25, not 0.5 (``--vf-coef 0.5``; every script here);
 - counts are updated at every step, not once per rollout;
 - r is not divided by (1 + beta) (``--divide-by-one-plus-beta`` does, as that code).
 
@@ -69,7 +70,7 @@ class Args:
     clip_coef: float = 0.2  # the surrogate clipping coefficient
     clip_vloss: bool = False  # if toggled, the value loss is clipped as in the PPO paper
     ent_coef: float = 0.0005  # coefficient of the entropy bonus
-    vf_coef: float = 0.5  # coefficient of the value loss
+    vf_coef: float = 0.25  # c1 of Eq. 2.22 on (V - V_target)^2; thesis 0.5, 0.25 learns faster here (docs)
     max_grad_norm: float = 0.5  # the maximum norm for gradient clipping
     target_kl: Optional[float] = None  # the target KL divergence for early stopping of the epochs
     network: Literal["default", "lightweight"] = "default"  # conv trunk + heads, or actor/critic MLPs 64-64
@@ -410,9 +411,9 @@ def ppo_update(agent, optimizer, args, b, device):
                 v_unclipped = (newvalue - b["returns"][mb]) ** 2
                 v_clipped = b["values"][mb] + torch.clamp(newvalue - b["values"][mb],
                                                           -args.clip_coef, args.clip_coef)
-                v_loss = 0.5 * torch.max(v_unclipped, (v_clipped - b["returns"][mb]) ** 2).mean()
+                v_loss = torch.max(v_unclipped, (v_clipped - b["returns"][mb]) ** 2).mean()
             else:
-                v_loss = 0.5 * ((newvalue - b["returns"][mb]) ** 2).mean()
+                v_loss = ((newvalue - b["returns"][mb]) ** 2).mean()
             entropy_loss = entropy.mean()
             loss = pg_loss - args.ent_coef * entropy_loss + v_loss * args.vf_coef
             optimizer.zero_grad()
@@ -574,8 +575,9 @@ OPTIMAL_RETURNS = {  # median return of an optimal policy over levels (thesis Se
     "MiniGrid-MultiRoom-N7-S8-v0": 0.65, "MiniGrid-KeyCorridorS3R3-v0": 0.9,
     "MiniGrid-KeyCorridorS4R3-v0": 0.9, "MiniGrid-ObstructedMaze-2Dlh-v0": 0.95,
 }
-POSITIVE = ("num_envs", "num_steps", "num_minibatches", "update_epochs", "total_timesteps", "checkpoint_interval",
-            "learning_rate", "adam_eps", "progress_interval", "target_kl", "optimal_return")
+POSITIVE = ("num_envs", "num_steps", "num_minibatches", "update_epochs", "total_timesteps",
+            "checkpoint_interval", "learning_rate", "adam_eps", "progress_interval", "target_kl",
+            "optimal_return")
 NOT_NEGATIVE = ("ent_coef", "vf_coef", "clip_coef", "max_grad_norm", "beta", "eval_episodes", "torch_threads")
 
 
@@ -604,7 +606,8 @@ def check_common_args(args):
         raise ConfigError(f"unknown env id '{args.env_id}'{hint}")
     if not str(gym.registry[args.env_id].entry_point).startswith("minigrid"):
         raise ConfigError(f"'{args.env_id}' is not a MiniGrid env; this script needs the 7x7x3 MiniGrid view")
-    rules = (("must be positive", lambda v: v > 0, POSITIVE), ("must not be negative", lambda v: v >= 0, NOT_NEGATIVE),
+    rules = (("must be positive", lambda v: v > 0, POSITIVE),
+             ("must not be negative", lambda v: v >= 0, NOT_NEGATIVE),
              ("must be in [0, 1]", lambda v: 0.0 <= v <= 1.0, ("gamma", "gae_lambda")))
     for what, ok, names in rules:
         for name in names:  # None: the option is unset
@@ -676,8 +679,9 @@ class Run:
             import wandb
 
             name = os.path.basename(run_dir)
-            self.wandb = wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, config=vars(args),
-                                    name=name, dir=run_dir, resume="allow", id=name.replace("/", "_")[-128:])
+            self.wandb = wandb.init(project=args.wandb_project_name, entity=args.wandb_entity,
+                                    config=vars(args), name=name, dir=run_dir, resume="allow",
+                                    id=name.replace("/", "_")[-128:])
         self.stop, self.last_progress = False, 0.0
         self.old_handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         self.start_step, self.start_time = self.global_step, time.time()
@@ -711,13 +715,14 @@ class Run:
                    {"charts/SPS": self.sps(), "time/elapsed_s": time.time() - self.start_time})
         if update == num_updates or time.time() - self.last_progress >= self.args.progress_interval:
             self.last_progress, total = time.time(), self.args.total_timesteps
-            print(f"[{100.0 * global_step / total:5.1f}%] step {global_step:,}/{total:,} | {self.sps():,.0f} SPS"
-                  f" | return {t.mean_return():.3f}", flush=True)
+            print(f"[{100.0 * global_step / total:5.1f}%] step {global_step:,}/{total:,} | "
+                  f"{self.sps():,.0f} SPS | return {t.mean_return():.3f}", flush=True)
         if self.args.save_model and (update % self.args.checkpoint_interval == 0 or update == num_updates):
             self.checkpoint()
 
     def checkpoint(self):
-        state = {name: obj.state_dict() if hasattr(obj, "state_dict") else obj for name, obj in self.state.items()}
+        state = {name: obj.state_dict() if hasattr(obj, "state_dict") else obj
+                 for name, obj in self.state.items()}
         rng = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
         save_checkpoint(os.path.join(self.run_dir, "checkpoint.pt"), {
             "args": vars(self.args), "global_step": self.global_step, "update": self.update, **state,
@@ -747,7 +752,8 @@ class Run:
         for f in self.files.values():
             f.close()
         if self.wandb is not None:
-            self.wandb.summary.update({k: v for k, v in summary.items() if isinstance(v, (int, float, type(None)))})
+            self.wandb.summary.update({k: v for k, v in summary.items()
+                                       if isinstance(v, (int, float, type(None)))})
             self.wandb.finish()
         return summary
 
@@ -799,7 +805,8 @@ def evaluate(policy, args, run_dir, device, n_episodes):
     returns, lengths = [], []
     while len(returns) < n_episodes:
         with torch.inference_mode():
-            action = torch.distributions.Categorical(logits=policy(torch.as_tensor(obs, device=device).float()))
+            logits = policy(torch.as_tensor(obs, device=device).float())
+            action = torch.distributions.Categorical(logits=logits)
         obs, _, terminated, truncated, infos = envs.step(action.sample().cpu().numpy())
         for i, fi in enumerate(split_autoreset(obs, terminated, truncated, infos)[1]):
             if fi is not None and "episode" in fi and share[i] > 0:

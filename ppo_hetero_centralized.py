@@ -121,7 +121,7 @@ class Args:
     tree_filter: Optional[bool] = None
     """True: non-reproducible skilled experiences do not update the non-skilled agent's counts"""
     curiosity_type: Optional[Literal["counts", "rnd"]] = None
-    """visitation counts over map cells, or RND (the thesis's Setups 1, 2)"""
+    """visitation counts over map cells, or RND; default rnd in Setups 1, 2 (state-only presets), else counts"""
     curiosity_off_after_episodes: Optional[int] = None
     """beta = 0 for an agent after this many of its episodes (the thesis's _1000, _3000)"""
     beta: float = 1.0 / 3.0
@@ -546,14 +546,19 @@ class RNDCuriosity:
         with torch.no_grad():
             return self.models[self.index(agent)](self._input(agent, frames)).numpy()
 
-    def update(self, agent, frames, max_grad_norm):
-        k = self.index(agent)
-        loss = self.models[k](self._input(agent, frames)).mean()
-        self.optimizers[k].zero_grad()
-        loss.backward()
-        nn.utils.clip_grad_norm_(self.models[k].predictor.parameters(), max_grad_norm)
-        self.optimizers[k].step()
-        return loss.item()
+    def update(self, frames, max_grad_norm):
+        """One Adam step per predictor and iteration; frames[k]: agent k's frames of the rollout. The
+        centralized predictor learns from both agents' frames together. Returns the losses."""
+        losses = []
+        for k, model in enumerate(self.models):
+            agents = [k] if len(self.models) == 2 else [0, 1]
+            loss = model(torch.cat([self._input(a, frames[a]) for a in agents])).mean()
+            self.optimizers[k].zero_grad()
+            loss.backward()
+            nn.utils.clip_grad_norm_(model.predictor.parameters(), max_grad_norm)
+            self.optimizers[k].step()
+            losses.append(loss.item())
+        return losses
 
 
 # PPO -------------------------------------------------------------------------------------------
@@ -868,8 +873,10 @@ def train(args):
         # PPO: each actor on its own data; the critic one step per agent's batch -----------------
         for k in range(2):
             logs.update(ppo_update(actors[k], actor_opts[k], critics[k], critic_opts[k], buf[k], args, k))
-            if rnd is not None and args.curiosity != "none":
-                logs[f"{AGENTS[k]}/rnd_loss"] = rnd.update(k, buf[k]["frames"].reshape(T * N, 1, 42, 42), args.max_grad_norm)
+        if rnd is not None:  # RND learns once per iteration (centralized: both agents' frames in one step)
+            losses = rnd.update([buf[k]["frames"].reshape(T * N, 1, 42, 42) for k in range(2)], args.max_grad_norm)
+            names = [f"{AGENTS[k]}/rnd_loss" for k in range(2)] if len(losses) == 2 else ["charts/rnd_loss"]
+            logs.update(zip(names, losses))
 
         time_learn += time.perf_counter() - tick
         sps = (global_step - start_step) * 2 / max(time.time() - start_time, 1e-9)
@@ -1138,7 +1145,9 @@ def resolve_args(args):
     args.curiosity = args.curiosity or curiosity
     args.curiosity_input = args.curiosity_input or cur_input
     args.tree_filter = tree if args.tree_filter is None else args.tree_filter
-    args.curiosity_type = args.curiosity_type or "counts"
+    if args.curiosity_type is None:  # Sec. 3.4.1: RND in case study 1 (Setups 1, 2, state-only presets)
+        state_only = args.curiosity_input == "state" and not args.tree_filter
+        args.curiosity_type = "rnd" if args.setup in (1, 2) and state_only else "counts"
     if args.max_episode_steps is None:
         args.max_episode_steps = 2600 if args.setup == 3 else 2100
     if args.num_envs_per_agent is None:

@@ -201,10 +201,11 @@ def test_gae_bootstraps_truncations_and_not_terminals():
 
 @pytest.mark.parametrize("config, setup, expected", [
     ("PPO", 3, ("independent", "none", "state", False, "counts")),
-    ("IC_IC", 1, ("independent", "independent", "state", False, "counts")),
-    ("IC_CC", 1, ("independent", "centralized", "state", False, "counts")),
+    ("IC_IC", 1, ("independent", "independent", "state", False, "rnd")),  # Sec. 3.4.1: RND in Setups 1, 2
+    ("IC_CC", 1, ("independent", "centralized", "state", False, "rnd")),
+    ("CC_CC_sh_action", 1, ("centralized", "centralized", "state-action", False, "counts")),
     ("CC_IC", 3, ("uvfa", "independent", "state", False, "counts")),
-    ("CC_IC", 2, ("centralized", "independent", "state", False, "counts")),
+    ("CC_IC", 2, ("centralized", "independent", "state", False, "rnd")),
     ("CC_CC_sh", 3, ("uvfa", "centralized", "state", False, "counts")),
     ("CC_CC_sh_action", 3, ("uvfa", "centralized", "state-action", False, "counts")),
     ("CC_CC_sh_action_filter", 3, ("uvfa", "centralized", "state-action", True, "counts")),
@@ -500,7 +501,7 @@ def test_rnd_input_standardised_clipped_shared_and_bonus_is_feature_mse():
     assert own.bonus(0, frames[:2]) == pytest.approx(expected, rel=1e-5)
     before = own.bonus(0, frames).mean()
     for _ in range(20):
-        own.update(0, frames, 1.0)
+        own.update([frames, frames], 1.0)
     assert own.bonus(0, frames).mean() < before  # the predictor learns the seen frames
 
 
@@ -606,6 +607,24 @@ def test_critic_loss_is_on_v_or_on_q_of_the_taken_action(kind):
     logs = ph.ppo_update(actor, torch.optim.Adam(actor.parameters()), critic, torch.optim.Adam(critic.parameters()),
                          b, ph.resolve_args(ph.Args(update_epochs=1)), 0)
     assert logs["skilled/value_loss"] == pytest.approx(expected, rel=1e-5)
+
+
+def test_centralized_rnd_learns_once_per_iteration_on_both_agents_frames():
+    torch.manual_seed(0)
+    rnd = ph.RNDCuriosity("centralized", 8, 1e-4)
+    rng = np.random.default_rng(0)
+    f0, f1 = rng.random((6, 1, 42, 42)), rng.random((4, 1, 42, 42)) + 0.5
+    rnd.observe(0, f0)
+    rnd.observe(1, f1)
+    model = rnd.models[0]
+    loss = model(torch.cat([rnd._input(0, f0), rnd._input(1, f1)])).mean()
+    expected = torch.autograd.grad(loss, list(model.predictor.parameters()))
+    steps = []
+    rnd.optimizers[0].step = lambda: steps.append([p.grad.clone() for p in model.predictor.parameters()])
+    assert rnd.update([f0, f1], max_grad_norm=1e9) == [pytest.approx(loss.item())]
+    assert len(steps) == 1  # one step for both agents, not one each
+    for got, want in zip(steps[0], expected):
+        assert torch.allclose(got, want, atol=1e-7)
 
 
 @pytest.mark.parametrize("features", [16, 512])

@@ -146,7 +146,7 @@ def values_by_hand(run, k, u, rec):
 @pytest.mark.parametrize("kw", [
     {"config": "PPO"},                                          # independent critics, no curiosity
     {"config": "IC_IC"},                                        # independent critics and counts
-    {"config": "CC_IC", "setup": 2},                            # centralized Q critic (Eq. 3.3, 3.4)
+    {"config": "CC_IC", "setup": 2, "curiosity_type": "counts"},  # centralized Q critic (Eq. 3.3, 3.4)
     {"config": "CC_CC_sh_action_filter"},                       # the UVFA critic, Setup 3's default
 ], ids=lambda kw: kw["config"])
 def test_the_batch_values_and_advantages_each_agent_learns_from(kw, monkeypatch, tmp_path):
@@ -206,7 +206,7 @@ def test_counts_keys_are_the_cells_of_s_and_the_real_next_state(curiosity_input,
 
 def test_rnd_curiosity_sees_the_newest_frame_of_the_real_next_state(monkeypatch, tmp_path):
     seen = {"observe": [], "bonus": [], "update": []}
-    for name in seen:
+    for name in ("observe", "bonus"):
         real = getattr(ph.RNDCuriosity, name)
 
         def spy(self, agent, frames, *rest, _name=name, _real=real):
@@ -214,9 +214,18 @@ def test_rnd_curiosity_sees_the_newest_frame_of_the_real_next_state(monkeypatch,
             return _real(self, agent, frames, *rest)
 
         monkeypatch.setattr(ph.RNDCuriosity, name, spy)
+    real_update = ph.RNDCuriosity.update
+
+    def update(self, frames, max_grad_norm):  # once per iteration, with both agents' frames
+        seen["update"].append([[decode_frames(f) for f in fs] for fs in frames])
+        return real_update(self, frames, max_grad_norm)
+
+    monkeypatch.setattr(ph.RNDCuriosity, "update", update)
     run = Run(monkeypatch, tmp_path, config="IC_CC", setup=1, curiosity_type="rnd", obs_norm_init_steps=0)
+    assert len(seen["update"]) == U
     for u in range(U):
         for k in range(2):
             s2 = [(10 * k + i + 1, run.lines[i][u * T + t][1]) for t in range(T) for i in range(N)]
-            for name in seen:  # the statistics (Eq. 3.7), the bonus and the predictor's update
+            for name in ("observe", "bonus"):  # the statistics (Eq. 3.7) and the bonus
                 assert seen[name][2 * u + k] == (k, s2), name
+            assert seen["update"][u][k] == s2  # the predictor's update

@@ -55,9 +55,9 @@ def loss_by_hand(agent, b, args, rows=slice(None)):
     R, V_old = b["returns"][rows], b["values"][rows]
     if args.clip_vloss:
         v_clipped = V_old + torch.clamp(v - V_old, -c, c)
-        v_loss = 0.5 * torch.maximum((v - R) ** 2, (v_clipped - R) ** 2).mean()
+        v_loss = torch.maximum((v - R) ** 2, (v_clipped - R) ** 2).mean()
     else:
-        v_loss = 0.5 * ((v - R) ** 2).mean()
+        v_loss = ((v - R) ** 2).mean()  # Eq. 2.22: c1 (V - V_target)^2, no extra 1/2
     entropy = -(logp_all.exp() * logp_all).sum(-1).mean()
     return pg - args.ent_coef * entropy + args.vf_coef * v_loss, pg, v_loss, entropy
 
@@ -98,10 +98,10 @@ def test_value_loss_and_its_clipped_form(clip_vloss):
     R, V_old = b["returns"], b["values"]
     unclipped = (v - R) ** 2
     if clip_vloss:  # V_old is 0.5 ... -0.5 off V: the clip binds on the rows more than 0.3 away
-        expected = 0.5 * torch.maximum(unclipped, (V_old + torch.clamp(v - V_old, -0.3, 0.3) - R) ** 2).mean()
-        assert expected > 0.5 * unclipped.mean() + 1e-3
+        expected = torch.maximum(unclipped, (V_old + torch.clamp(v - V_old, -0.3, 0.3) - R) ** 2).mean()
+        assert expected > unclipped.mean() + 1e-3
     else:
-        expected = 0.5 * unclipped.mean()
+        expected = unclipped.mean()
     assert stats["losses/value_loss"] == pytest.approx(expected.item(), rel=1e-5)
     assert_same_grads(opt.grads[0], grads_of(agent, loss_by_hand(agent, b, args)[0]))
 

@@ -75,3 +75,9 @@ def test_scripts_import_no_repo_module():
             m = re.match(r"\s*(?:from|import)\s+([\w.]+)", line)
             if m:
                 assert m.group(1).split(".")[0] not in local, f"{path}: {line.strip()}"
+
+
+@pytest.mark.parametrize("path", MINIGRID_SCRIPTS, ids=os.path.basename)
+def test_no_line_over_110_characters(path):
+    long = [i for i, line in enumerate(open(path), 1) if len(line.rstrip("\n")) > 110]
+    assert not long, f"{os.path.basename(path)}: lines {long} are over 110 characters"

@@ -243,6 +243,7 @@ def test_chapter_5_grids_run_the_thesis_setup(name, steps, minibatch):
         assert (f["--num-envs"], f["--num-steps"], f["--num-minibatches"]) == ("1", steps, "4"), run.flags
         assert int(steps) // int(f["--num-minibatches"]) == int(minibatch)
         assert (f["--learning-rate"], f["--ent-coef"], f["--activation"]) == ("1e-4", "0.01", "tanh")
+        assert f["--vf-coef"] == "0.5"  # c1 of Eq. 2.22 (the scripts' default is 0.25)
 
 
 @pytest.mark.parametrize("name", ["ch4_beta.json", "ch4_networks.json", "ch4_scaling.json"])
@@ -254,3 +255,19 @@ def test_chapter_4_grids_use_raw_bonuses(name):
         if run.script == "ppo_ride.py":
             assert "--no-int-reward-norm" in run.flags
         assert "--int-reward-norm" not in run.flags
+        assert _flag_values(run.flags)["--vf-coef"] == "0.5"  # c1 of Eq. 2.22 (the scripts' default is 0.25)
+
+
+def test_small_mazes_runs_both_variants_and_reads_the_return_at_a_frame(tmp_path, capsys, monkeypatch):
+    import small_mazes
+
+    monkeypatch.chdir(tmp_path)
+    small_mazes.main(["ppo_counts", "--rooms", "3", "--frames", "4096", "--at", "2048", "--seeds", "1",
+                      "--a", "--num-envs 4 --num-minibatches 2", "--b", "--num-envs 4 --num-minibatches 2 --beta 0"])
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
+    assert [(r["variant"], r["seed"]) for r in rows] == [("a", 1), ("b", 1)]
+    metrics = tmp_path / "m.jsonl"
+    metrics.write_text("\n".join(json.dumps({"global_step": g, "charts/episodic_return": r})
+                                 for g, r in [(1000, float("nan")), (2000, 0.25), (3000, 0.5)]) + "\n")
+    assert small_mazes.return_at(str(metrics), 2500) == 0.25
+    assert small_mazes.return_at(str(metrics), 3000) == 0.5
