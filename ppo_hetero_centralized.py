@@ -5,11 +5,11 @@ Two agents learn the same modified "My Way Home" map in their own games; the ski
 one more action: crouch + forward (Setups 1, 2: a low corridor) or USE (Setup 3: a door).
 
     A = A_ext + beta * A_int, beta = 1/3, one GAE per stream (used as it is)           (Eq. 3.2)
-    --critic independent: V_ext(s), V_int(s) per agent
+    --critic independent: V_ext(s), V_int(s) per agent (Setup 3: an LSTM(128) fed a_t, Table 3.1)
              centralized: one Q(s, a) over the union of actions, for both agents, and
                           V_x(s) = sum_{a in A_x} pi_x(a|s) Q(s, a)                       (Eq. 3.3)
                           L = mean (Q(s_t, a_t) - Q_hat_t)^2, one step per agent's batch  (Eq. 3.4)
-             uvfa:        centralized, fed the agent id and the previous action, LSTM(128)
+             uvfa:        centralized, fed the agent id and the action taken a_t, LSTM(128)
                           (Eq. 3.5, Table 3.1)
     curiosity (--curiosity none|independent|centralized, --curiosity-type counts|rnd):
       counts r_int = 1/sqrt(N(key)), key the agent's cell after the step in a 30 x 26 grid, or the
@@ -349,16 +349,18 @@ class Actor(nn.Module):
 
 class Critic(nn.Module):
     """kind independent: (V_ext, V_int) of shape (B, 1) each; centralized / uvfa: Q_ext and Q_int
-    over the union of actions, (B, 5) each. uvfa adds the agent id and previous action and an
-    LSTM(128), and takes sequences (T, N, ...) with the LSTM state of their first step."""
+    over the union of actions, (B, 5) each. recurrent (uvfa; independent in Setup 3, as the
+    thesis's code): fed the action just taken a_t (one-hot, and the agent id for uvfa) into an
+    LSTM(128); it takes sequences (T, N, ...) with the LSTM state of their first step."""
 
-    def __init__(self, kind, bf16=False):
+    def __init__(self, kind, bf16=False, recurrent=None):
         super().__init__()
         self.kind = kind
+        self.recurrent = kind == "uvfa" if recurrent is None else recurrent
         self.trunk = ConvTrunk(bf16=bf16)
         width = 1 if kind == "independent" else N_UNION
-        if kind == "uvfa":
-            self.lstm = nn.LSTM(256 + N_UNION + 2, 128)
+        if self.recurrent:
+            self.lstm = nn.LSTM(256 + N_UNION + (2 if kind == "uvfa" else 0), 128)
             for name, param in self.lstm.named_parameters():
                 if "bias" in name:
                     nn.init.constant_(param, 0)
@@ -371,21 +373,20 @@ class Critic(nn.Module):
     def initial_state(self, n):
         return (torch.zeros(1, n, 128), torch.zeros(1, n, 128))
 
-    def forward(self, obs, prev_action=None, agent_id=None, starts=None, state=None, states=None):
-        """obs: (B, 4, 42, 42), or (T, N, 4, 42, 42) for uvfa, with prev_action (T, N) in the
-        union space (-1 at an episode start), agent_id (int) and starts (T, N), 1 where a new
-        episode begins (the LSTM state is cleared there). Returns ext, int and the new state;
-        `states`, a dict, collects the state after t for every t followed by an episode start
-        and for the last step."""
-        if self.kind != "uvfa":
+    def forward(self, obs, action=None, agent_id=None, starts=None, state=None, states=None):
+        """obs: (B, 4, 42, 42), or (T, N, 4, 42, 42) if recurrent, with action (T, N) a_t in the
+        union space, agent_id (int) and starts (T, N), 1 where a new episode begins (the LSTM state
+        is cleared there). Returns ext, int and the new state; `states`, a dict, collects the state
+        after t for every t followed by an episode start and for the last step."""
+        if not self.recurrent:
             h = self.trunk(obs)
             return self.ext(h), self.int(h), None
         T, N = obs.shape[:2]
         h = self.trunk(obs.reshape((T * N,) + obs.shape[2:])).reshape(T, N, -1)
-        prev = nn.functional.one_hot(prev_action.clamp(min=0), N_UNION).float() * (prev_action >= 0).unsqueeze(-1)
-        ident = torch.zeros(T, N, 2)
-        ident[..., agent_id] = 1.0
-        x = torch.cat([h, prev, ident], dim=-1)
+        x = [h, nn.functional.one_hot(action, N_UNION).float()]
+        if self.kind == "uvfa":
+            x.append(nn.functional.one_hot(torch.full((T, N), agent_id), 2).float())
+        x = torch.cat(x, dim=-1)
         # one LSTM call per stretch without an episode start (starts are rare: episodes are long)
         cuts = [0] + [t for t in range(1, T) if bool(starts[t].any())] + [T]
         outs = []
@@ -578,14 +579,15 @@ def gae(rewards, values, next_values, terminals, ends, gamma, lam):
 
 def critic_values(critic, b, probs, agent_id, state0):
     """V_ext, V_int (T, N) of a rollout's states for agent `agent_id`: the critic's V, or Eq. 3.3
-    from its Q and the agent's probs (T, N, |A_x|); for uvfa also the LSTM state after each step."""
+    from its Q and the agent's probs (T, N, |A_x|); if recurrent also the LSTM state after each step."""
     obs = torch.as_tensor(b["obs"])
     T, N = obs.shape[:2]
-    if critic.kind == "uvfa":
+    if critic.recurrent:
         states = {}
-        q_ext, q_int, state = critic(obs, torch.as_tensor(b["prev"]), agent_id, torch.as_tensor(b["start"]), state0,
-                                     states=states)
-        return state_values(q_ext, probs), state_values(q_int, probs), states
+        e, i, _ = critic(obs, torch.as_tensor(b["act"]), agent_id, torch.as_tensor(b["start"]), state0, states=states)
+        if critic.kind == "independent":
+            return e[..., 0], i[..., 0], states
+        return state_values(e, probs), state_values(i, probs), states
     e, i, _ = critic(obs.reshape((T * N,) + obs.shape[2:]))
     if critic.kind == "independent":
         return e[:, 0].reshape(T, N), i[:, 0].reshape(T, N), None
@@ -593,19 +595,27 @@ def critic_values(critic, b, probs, agent_id, state0):
     return state_values(e, p).reshape(T, N), state_values(i, p).reshape(T, N), None
 
 
-def single_values(critic, actor, obs, prev, agent_id, state):
-    """V_ext, V_int of single states obs (n, 4, 42, 42) that follow the given LSTM state."""
+def sample_actions(probs):
+    """a ~ pi(.|s) per row of probs (n, |A_x|): what a recurrent critic is fed at a state the
+    rollout did not act in (s_T, a truncation's last frame), as the thesis's code."""
+    return torch.multinomial(probs, 1)[:, 0]
+
+
+def single_values(critic, actor, obs, start, agent_id, state):
+    """V_ext, V_int of single states obs (n, 4, 42, 42) that follow the given LSTM state (cleared
+    where start is 1); a recurrent critic is fed an action drawn from pi(.|obs)."""
     probs = torch.softmax(actor(obs), -1)
-    if critic.kind == "uvfa":
-        e, i, _ = critic(obs[None], prev[None], agent_id, (prev[None] < 0).float(), state)
-        return state_values(e[0], probs), state_values(i[0], probs)
-    e, i, _ = critic(obs)
+    if critic.recurrent:
+        e, i, _ = critic(obs[None], sample_actions(probs)[None], agent_id, start[None].float(), state)
+        e, i = e[0], i[0]
+    else:
+        e, i, _ = critic(obs)
     if critic.kind == "independent":
         return e[:, 0], i[:, 0]
     return state_values(e, probs), state_values(i, probs)
 
 
-def rollout_values(critic, actor, b, last_obs, last_prev, agent_id):
+def rollout_values(critic, actor, b, last_obs, last_start, agent_id):
     """Values of the rollout's states, the values of the states after them (V(real last obs) at
     truncations, V(s_T) after the last step) and the LSTM state that the next rollout starts from."""
     T, N = b["act"].shape
@@ -614,14 +624,13 @@ def rollout_values(critic, actor, b, last_obs, last_prev, agent_id):
     next_ext, next_int = torch.zeros(T, N), torch.zeros(T, N)
     next_ext[:-1], next_int[:-1] = v_ext[1:], v_int[1:]
     end_state = states[T - 1] if states else None
-    e, i = single_values(critic, actor, torch.as_tensor(last_obs), torch.as_tensor(last_prev), agent_id, end_state)
+    e, i = single_values(critic, actor, torch.as_tensor(last_obs), torch.as_tensor(last_start), agent_id, end_state)
     next_ext[-1], next_int[-1] = e, i
     for (t, n), final in b["final_obs"].items():  # truncated: bootstrap from the real last obs
         state = None
         if states:  # a truncation at t is followed by a start at t + 1, so the state is kept
             state = (states[t][0][:, n:n + 1], states[t][1][:, n:n + 1])
-        e, i = single_values(critic, actor, torch.as_tensor(final)[None], torch.as_tensor(b["act"][t, n:n + 1]),
-                             agent_id, state)
+        e, i = single_values(critic, actor, torch.as_tensor(final)[None], torch.zeros(1), agent_id, state)
         next_ext[t, n], next_int[t, n] = e[0], i[0]
     return v_ext.numpy(), v_int.numpy(), next_ext.numpy(), next_int.numpy(), end_state
 
@@ -629,7 +638,7 @@ def rollout_values(critic, actor, b, last_obs, last_prev, agent_id):
 def ppo_update(actor, actor_opt, critic, critic_opt, b, args, agent_id):
     """PPO on one agent's rollout (one minibatch, as the thesis): the clipped surrogate with an
     entropy bonus for its actor, and the critic's MSE on both heads, on V (independent) or on
-    Q(s_t, a_t) (Eq. 3.4). uvfa replays the sequences from the rollout's first LSTM state."""
+    Q(s_t, a_t) (Eq. 3.4). A recurrent critic replays the sequences from the rollout's first LSTM state."""
     T, N = b["act"].shape
     obs = torch.as_tensor(b["obs"]).reshape(T * N, 4, 42, 42)
     act = torch.as_tensor(b["act"]).reshape(-1)
@@ -651,8 +660,8 @@ def ppo_update(actor, actor_opt, critic, critic_opt, b, args, agent_id):
         nn.utils.clip_grad_norm_(actor.parameters(), args.max_grad_norm)
         actor_opt.step()
 
-        if critic.kind == "uvfa":
-            e, i, _ = critic(torch.as_tensor(b["obs"]), torch.as_tensor(b["prev"]), agent_id,
+        if critic.recurrent:  # fed the actions taken, a_t
+            e, i, _ = critic(torch.as_tensor(b["obs"]), torch.as_tensor(b["act"]), agent_id,
                              torch.as_tensor(b["start"]), b["lstm0"])
             e, i = e.reshape(T * N, -1), i.reshape(T * N, -1)
         else:
@@ -696,7 +705,8 @@ def train(args):
     actors = [Actor(n, args.bf16) for n in n_actions]
     actor_opts = [torch.optim.Adam(a.parameters(), lr=args.learning_rate, eps=args.adam_eps) for a in actors]
     if args.critic == "independent":
-        critics = [Critic("independent", args.bf16), Critic("independent", args.bf16)]
+        # Setup 3's independent critics are recurrent and fed a_t, as the thesis's code (and uvfa)
+        critics = [Critic("independent", args.bf16, recurrent=args.setup == 3) for _ in AGENTS]
     else:
         critics = [Critic(args.critic, args.bf16)] * 2
     critic_opts = [torch.optim.Adam(c.parameters(), lr=args.learning_rate, eps=args.adam_eps) for c in critics]
@@ -734,12 +744,12 @@ def train(args):
     run_logger = RunLogger(args, run_dir, update if args.resume else None)
     stop_flag = StopFlag()
 
-    obs, pos, prev_act = [], [], []
+    obs, pos, starts = [], [], []
     for k in range(2):
         o, info = envs[k].reset(seed=[args.seed + 10000 * (k * N + i) for i in range(N)])
         obs.append(o)
         pos.append(np.stack([info["x"], info["y"]], axis=1))
-        prev_act.append(np.full(N, -1, np.int64))
+        starts.append(np.ones(N, bool))  # the next step is an episode's first
     if rnd is not None and args.obs_norm_init_steps > 0:  # Eq. 3.7 statistics from random play
         for k in range(2):
             envs[k].action_space.seed(args.seed + k)  # so that the same seed gives the same run
@@ -748,7 +758,7 @@ def train(args):
                 rnd.observe(k, o[:, -1:])
             obs[k], info = envs[k].reset(seed=[args.seed + 10000 * (k * N + i) + 1 for i in range(N)])
             pos[k] = np.stack([info["x"], info["y"]], axis=1)
-    lstm_state = [critics[0].initial_state(N) if args.critic == "uvfa" else None for _ in AGENTS]
+    lstm_state = [critics[k].initial_state(N) if critics[k].recurrent else None for k in range(2)]
     ep_len = [np.zeros(N, np.int64) for _ in AGENTS]
     ep_shortcut = [np.zeros(N, bool) for _ in AGENTS]
     start_step, start_time = global_step, time.time()
@@ -776,7 +786,7 @@ def train(args):
         for k in range(2):
             buf.append({
                 "obs": np.zeros((T, N, 4, 42, 42), np.float32), "act": np.zeros((T, N), np.int64),
-                "prev": np.zeros((T, N), np.int64), "start": np.zeros((T, N), np.float32),
+                "start": np.zeros((T, N), np.float32),
                 "logp": np.zeros((T, N), np.float32), "probs": np.zeros((T, N, n_actions[k]), np.float32),
                 "r_ext": np.zeros((T, N), np.float32), "r_int": np.zeros((T, N), np.float32),
                 "term": np.zeros((T, N), np.float32), "end": np.zeros((T, N), np.float32),
@@ -789,7 +799,7 @@ def train(args):
         for t in range(T):
             for k in range(2):
                 b = buf[k]
-                b["obs"][t], b["prev"][t], b["start"][t] = obs[k], prev_act[k], (prev_act[k] < 0)
+                b["obs"][t], b["start"][t] = obs[k], starts[k]
                 with torch.no_grad():
                     logits = actors[k](torch.as_tensor(obs[k]))
                     dist = torch.distributions.Categorical(logits=logits)
@@ -819,7 +829,7 @@ def train(args):
                 real_next = np.array([infos["final_obs"][i] if done[i] else next_obs[i] for i in range(N)], np.float32)
                 b["frames"][t] = real_next[:, -1:]
                 b["r_ext"][t], b["term"][t], b["end"][t] = reward, term, done
-                prev_act[k] = np.where(done, -1, action.numpy())
+                starts[k] = done
                 obs[k] = next_obs
             global_step += N
 
@@ -840,7 +850,7 @@ def train(args):
                 beta = 0.0
             b["beta"] = beta
             with torch.no_grad():
-                v_ext, v_int, next_ext, next_int, new_state = rollout_values(critics[k], actors[k], b, obs[k], prev_act[k], k)
+                v_ext, v_int, next_ext, next_int, new_state = rollout_values(critics[k], actors[k], b, obs[k], starts[k], k)
             lstm_state[k] = new_state
             a_ext = gae(b["r_ext"], v_ext, next_ext, b["term"], b["end"], args.gamma, args.gae_lambda)
             a_int = gae(b["r_int"], v_int, next_int, b["term"], b["end"], args.gamma, args.gae_lambda)

@@ -120,7 +120,7 @@ def random_rollouts(args, critic):
     out = []
     for n in (ph.N_UNION, ph.N_UNION - 1):
         out.append({"n": n, "obs": np.random.rand(T, N, 4, 42, 42).astype(np.float32),
-                    "act": np.random.randint(0, n, (T, N)), "prev": np.random.randint(-1, n, (T, N)),
+                    "act": np.random.randint(0, n, (T, N)),
                     "start": np.zeros((T, N), np.float32), "logp": np.full((T, N), -np.log(n), np.float32),
                     "adv": np.random.randn(T, N).astype(np.float32), "ret_ext": np.random.rand(T, N).astype(np.float32),
                     "ret_int": np.random.rand(T, N).astype(np.float32), "lstm0": critic.initial_state(N)})

@@ -308,19 +308,18 @@ def test_uvfa_lstm_in_stretches_equals_step_by_step():
     critic = ph.Critic("uvfa")
     T, N = 6, 2
     obs = torch.rand(T, N, 4, 42, 42)
-    prev = torch.randint(-1, 5, (T, N))
+    act = torch.randint(0, 5, (T, N))
     starts = torch.zeros(T, N)
     starts[0, 0] = starts[3, 1] = 1.0
-    prev[starts.bool()] = -1
     states = {}
-    e, i, last = critic(obs, prev, 1, starts, critic.initial_state(N), states=states)
+    e, i, last = critic(obs, act, 1, starts, critic.initial_state(N), states=states)
     assert sorted(states) == [2, 5]
     # by hand, one step at a time, clearing the state where an episode starts
     state = critic.initial_state(N)
     for t in range(T):
         keep = (1.0 - starts[t]).view(1, N, 1)
         state = (state[0] * keep, state[1] * keep)
-        e_t, i_t, state = critic(obs[t:t + 1], prev[t:t + 1], 1, torch.zeros(1, N), state)
+        e_t, i_t, state = critic(obs[t:t + 1], act[t:t + 1], 1, torch.zeros(1, N), state)
         assert torch.allclose(e_t[0], e[t], atol=1e-5) and torch.allclose(i_t[0], i[t], atol=1e-5)
         if t == 2:
             assert torch.allclose(state[0], states[2][0], atol=1e-6)

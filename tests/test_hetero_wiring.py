@@ -1,7 +1,7 @@
 """What ppo_hetero_centralized's training loop feeds its parts, with scripted games in place of
 ViZDoom (tests/scripted.py): the rollout batch, the values GAE gets (V for independent critics,
-Eq. 3.3's sum over a of pi(a|s) Q(s, a) for the centralized and UVFA ones, the UVFA's previous
-action and episode starts), GAE cut at terminals and truncations with truncations bootstrapped
+Eq. 3.3's sum over a of pi(a|s) Q(s, a) for the centralized and UVFA ones; the recurrent critics
+fed a_t and the episode starts), GAE cut at terminals and truncations with truncations bootstrapped
 from V(the real last frame), beta on the intrinsic advantage, and the counts keys (the cell
 before the step and after it, the real last cell at an episode's end).
 
@@ -76,6 +76,15 @@ class Run:
             return real_step(counts, agent, env, key, special, done)
 
         monkeypatch.setattr(ph.CountCuriosity, "step", step)
+        self.sampled = []  # the actions recurrent critics were fed at s_T and at truncations, in order
+        real_sample = ph.sample_actions
+
+        def sample_actions(probs):
+            a = real_sample(probs)
+            self.sampled.append(a.clone())
+            return a
+
+        monkeypatch.setattr(ph, "sample_actions", sample_actions)
         self.args = ph.resolve_args(ph.Args(num_envs_per_agent=N, num_steps=T, total_timesteps=U * N * T,
                                             run_name="w", progress_interval=1e6, save_images=False,
                                             torch_threads=1, **kw))
@@ -90,10 +99,11 @@ class Run:
         return np.array([self.envs[k].envs[i].actions[u * T:(u + 1) * T] for i in range(N)]).T
 
 
-def values_by_hand(run, k, u, rec):
+def values_by_hand(run, k, u, rec, sampled):
     """(V_ext, V_int) of s_t, of the real last frame of each truncation, and of s_T, computed here:
-    V heads for independent critics, else Eq. 3.3 with the agent's own pi (UVFA: the LSTM run over
-    the episode so far, fed the previous action, cleared at episode starts)."""
+    V heads for independent critics, else Eq. 3.3 with the agent's own pi (recurrent critics: the
+    LSTM run over the episode so far, fed a_t, cleared at episode starts; at s_T and a truncation's
+    last frame fed the action drawn there, `sampled`: [s_T's (N,), then one per truncation])."""
     b, actor, critic = rec["b"], rec["actor"], rec["critic"]
     tags = 10 * k + np.arange(N) + 1
     trunc, done = run.field(5, u), run.field(4, u) | run.field(5, u)
@@ -109,7 +119,7 @@ def values_by_hand(run, k, u, rec):
         return (pi * q[:, :pi.shape[1]]).sum(-1)  # Eq. 3.3
 
     with torch.no_grad():
-        if critic.kind != "uvfa":
+        if not critic.recurrent:
             e, i_, _ = critic(obs.reshape(T * N, 4, 42, 42))
             flat = obs.reshape(T * N, 4, 42, 42)
             V = [v(flat, e).reshape(T, N).numpy(), v(flat, i_).reshape(T, N).numpy()]
@@ -118,25 +128,25 @@ def values_by_hand(run, k, u, rec):
             Va = [v(torch.as_tensor(after), q).numpy() for q in critic(torch.as_tensor(after))[:2]]
             return V, Vf, Va
         h0, c0 = b["lstm0"]
-        prev, start = torch.as_tensor(b["prev"]), torch.as_tensor(b["start"])
+        act, start = torch.as_tensor(b["act"]), torch.as_tensor(b["start"])
+        at_final = dict(zip(finals, sampled[1:]))
         V = [np.zeros((T, N)), np.zeros((T, N))]
         Vf, Va = {}, [np.zeros(N), np.zeros(N)]
         for i in range(N):
             def seq(x, p, s):  # env i's sequence from the rollout's first state
                 qe, qi, _ = critic(x[:, None], p[:, None], k, s[:, None], (h0[:, i:i + 1], c0[:, i:i + 1]))
                 return qe[:, 0], qi[:, 0]
-            qe, qi = seq(obs[:, i], prev[:, i], start[:, i])
+            qe, qi = seq(obs[:, i], act[:, i], start[:, i])
             V[0][:, i], V[1][:, i] = v(obs[:, i], qe).numpy(), v(obs[:, i], qi).numpy()
             for (t, j), f in finals.items():
                 if j == i:  # the real last frame, after a_t, in the same episode
                     x = torch.cat([obs[:t + 1, i], torch.as_tensor(f)[None]])
-                    p = torch.cat([prev[:t + 1, i], torch.as_tensor(b["act"][t, i:i + 1])])
+                    p = torch.cat([act[:t + 1, i], at_final[(t, i)]])
                     s = torch.cat([start[:t + 1, i], torch.zeros(1)])
                     qe, qi = seq(x, p, s)
                     Vf[(t, i)] = [v(x[-1:], qe[-1:])[0].item(), v(x[-1:], qi[-1:])[0].item()]
             x = torch.cat([obs[:, i], torch.as_tensor(after[i:i + 1])])
-            a_last = -1 if last_done[i] else int(b["act"][-1, i])
-            p = torch.cat([prev[:, i], torch.tensor([a_last])])
+            p = torch.cat([act[:, i], sampled[0][i:i + 1]])
             s = torch.cat([start[:, i], torch.tensor([1.0 if last_done[i] else 0.0])])
             qe, qi = seq(x, p, s)
             Va[0][i], Va[1][i] = v(x[-1:], qe[-1:])[0].item(), v(x[-1:], qi[-1:])[0].item()
@@ -145,14 +155,16 @@ def values_by_hand(run, k, u, rec):
 
 @pytest.mark.parametrize("kw", [
     {"config": "PPO"},                                          # independent critics, no curiosity
-    {"config": "IC_IC"},                                        # independent critics and counts
+    {"config": "IC_IC"},                                        # Setup 3: recurrent independent critics fed a_t
+    {"config": "IC_IC", "setup": 1, "curiosity_type": "counts"},  # Setups 1, 2: feed-forward ones
     {"config": "CC_IC", "setup": 2, "curiosity_type": "counts"},  # centralized Q critic (Eq. 3.3, 3.4)
     {"config": "CC_CC_sh_action_filter"},                       # the UVFA critic, Setup 3's default
-], ids=lambda kw: kw["config"])
+], ids=lambda kw: f"{kw['config']}_setup{kw.get('setup', 3)}")
 def test_the_batch_values_and_advantages_each_agent_learns_from(kw, monkeypatch, tmp_path):
     run = Run(monkeypatch, tmp_path, **kw)
     g, lam, beta = run.args.gamma, run.args.gae_lambda, run.args.beta
     assert len(run.batches) == U
+    calls = list(run.sampled)
     for u in range(U):
         term, trunc = run.field(4, u), run.field(5, u)
         for k in range(2):
@@ -163,13 +175,19 @@ def test_the_batch_values_and_advantages_each_agent_learns_from(kw, monkeypatch,
             assert (b["act"] == run.actions(k, u)).all()
             assert (b["term"] == term).all() and (b["end"] == (term | trunc)).all()
             assert (b["r_ext"] == term).all()  # 1 at the goal
-            # the UVFA's inputs: the previous action of the same episode, -1 and a start flag at a start
+            # the recurrent critics' start flags: 1 at an episode's first step
             first = np.zeros((T, N), bool)
             first[0] = [run.lines[i][u * T][2] == [GAME0, GAME1][i][0]["cells"][0] for i in range(N)]
             first[1:] = (term | trunc)[:-1]
-            prev_act = np.vstack([run.batches[u - 1][k]["b"]["act"][-1:] if u else np.full((1, N), -1), b["act"][:-1]])
-            assert (b["start"] == first).all() and (b["prev"] == np.where(first, -1, prev_act)).all()
-            V, Vf, Va = values_by_hand(run, k, u, rec)
+            assert (b["start"] == first).all()
+            # Table 3.1: Setup 3's critics (uvfa, independent) have an LSTM(128); Setups 1, 2's none
+            assert rec["critic"].recurrent == (run.args.setup == 3 and run.args.critic in ("uvfa", "independent"))
+            if rec["critic"].recurrent:
+                assert rec["critic"].lstm.input_size == 256 + ph.N_UNION + (2 if run.args.critic == "uvfa" else 0)
+            sampled = []
+            if rec["critic"].recurrent:
+                sampled, calls = calls[:1 + int(trunc.sum())], calls[1 + int(trunc.sum()):]
+            V, Vf, Va = values_by_hand(run, k, u, rec, sampled)
             adv = []
             for stream, r in ((0, b["r_ext"]), (1, b["r_int"])):
                 v_final = np.zeros((T, N))
@@ -180,10 +198,11 @@ def test_the_batch_values_and_advantages_each_agent_learns_from(kw, monkeypatch,
             assert b["ret_int"] == pytest.approx(adv[1] + V[1], abs=2e-4)
             used_beta = 0.0 if run.args.curiosity == "none" else beta
             assert b["adv"] == pytest.approx(adv[0] + used_beta * adv[1], abs=2e-4)
-    if run.args.critic == "uvfa":  # the second rollout starts from the LSTM state the first one ended in
+    assert not calls  # every drawn action was accounted for
+    if run.batches[0][0]["critic"].recurrent:  # the second rollout starts from the state the first ended in
         rec = run.batches[0][0]
         b = rec["b"]
-        _, _, state = rec["critic"](torch.as_tensor(b["obs"]), torch.as_tensor(b["prev"]), 0,
+        _, _, state = rec["critic"](torch.as_tensor(b["obs"]), torch.as_tensor(b["act"]), 0,
                                     torch.as_tensor(b["start"]), b["lstm0"])
         assert torch.allclose(run.batches[1][0]["b"]["lstm0"][0], state[0], atol=1e-5)
         assert not torch.equal(run.batches[1][0]["b"]["lstm0"][0], torch.zeros_like(state[0]))
