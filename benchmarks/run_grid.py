@@ -184,9 +184,11 @@ def run_local(runs, grid_name, workdir, workers, stop_at_optimal, python=sys.exe
         time.sleep(poll_s if running else 0)
         for item in list(running):
             run, proc, run_dir, t0 = item
-            if stop_at_optimal and proc.poll() is None and reached_optimal(run_dir, optimal.get(run.env_id)):
-                open(os.path.join(run_dir, "stopped_at_optimal"), "w").close()
-                proc.send_signal(signal.SIGTERM)
+            marker = os.path.join(run_dir, "stopped_at_optimal")
+            if (stop_at_optimal and proc.poll() is None and not os.path.exists(marker)
+                    and reached_optimal(run_dir, optimal.get(run.env_id))):
+                open(marker, "w").close()
+                proc.send_signal(signal.SIGTERM)  # once: a second one would stop the script at once
             if proc.poll() is not None:
                 running.remove(item)
                 results[run.name(grid_name)] = proc.returncode

@@ -3,6 +3,7 @@ builder on hand-made run folders, and the plots."""
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -79,6 +80,29 @@ def test_runner_stops_a_run_at_the_optimal_return(tmp_path, monkeypatch, capsys)
     assert summary["interrupted"] and summary["global_step"] < 2_000_000
     assert summary["frames_to_optimal"] is not None
     assert (run / "stopped_at_optimal").exists() and run_grid.status(str(run)) == "done"
+
+
+def test_runner_signals_a_run_that_reached_the_optimal_return_once(tmp_path, monkeypatch):
+    """A second SIGTERM would stop the script at once, before its summary is written."""
+    class SlowToStop:  # still running for a few polls after the signal
+        signals, polls, returncode = [], 0, None
+
+        def poll(self):
+            self.polls += 1
+            if self.polls > 6:
+                self.returncode = 0
+            return self.returncode
+
+        def send_signal(self, sig):
+            self.signals.append(sig)
+
+    proc = SlowToStop()
+    run = run_grid.Run("x", "ppo_counts.py", "MiniGrid-Empty-5x5-v0", 1, 1000)
+    monkeypatch.setattr(run_grid, "start", lambda *a: (proc, str(tmp_path), "new"))
+    monkeypatch.setattr(run_grid, "reached_optimal", lambda run_dir, optimal: True)
+    monkeypatch.setattr(run_grid, "describe", lambda run_dir: "")
+    assert run_grid.run_local([run], "g", str(tmp_path), 1, True, poll_s=0.0) == {run.name("g"): 0}
+    assert proc.signals == [signal.SIGTERM]
 
 
 def test_budget_scaling_and_selection(tmp_path):
