@@ -123,11 +123,11 @@ class Args:
     curiosity_type: Optional[Literal["counts", "rnd"]] = None
     """visitation counts over map cells, or RND; default rnd in Setups 1, 2 (state-only presets), else counts"""
     curiosity_off_after_episodes: Optional[int] = None
-    """beta = 0 for an agent after this many of its episodes (the thesis's _1000, _3000)"""
+    """beta = 0 for an agent after this many of its episodes (of N games, as every episode count here)"""
     beta: float = 1.0 / 3.0
     """weight of the intrinsic advantage (Eq. 3.2)"""
     total_episodes: int = 6000
-    """training stops when both agents have finished this many episodes"""
+    """training stops when both agents have finished this many episodes (one: an agent's N games, thesis)"""
     total_timesteps: Optional[int] = None
     """or when both agents have taken this many steps (each)"""
     num_steps: int = 50
@@ -715,7 +715,7 @@ def train(args):
     counts = CountCuriosity(args.curiosity, args.tree_filter, N) if args.curiosity != "none" and args.curiosity_type == "counts" else None
     rnd = RNDCuriosity(args.curiosity, args.rnd_features, args.learning_rate) if args.curiosity != "none" and args.curiosity_type == "rnd" else None
     int_norm = [IntrinsicReturnNorm(N, args.gamma) for _ in AGENTS]
-    trackers = [AgentTracker() for _ in AGENTS]
+    trackers = [AgentTracker(games=N) for _ in AGENTS]  # an episode: an agent's N games (thesis)
     visits = [np.zeros(GRID, np.int64) for _ in AGENTS]
     vdiff_sum, vdiff_n = np.zeros(GRID), np.zeros(GRID)
     adv_ext_sum = [np.zeros(GRID) for _ in AGENTS]
@@ -893,7 +893,8 @@ def train(args):
         for k in range(2):
             tr = trackers[k]
             logs.update({f"{AGENTS[k]}/success_rate": tr.success_rate(), f"{AGENTS[k]}/steps_to_goal": tr.steps_to_goal(),
-                         f"{AGENTS[k]}/episodes": tr.episodes})
+                         f"{AGENTS[k]}/episodes": tr.episodes, f"{AGENTS[k]}/games": tr.games,
+                         f"{AGENTS[k]}/game_success_rate": tr.game_success_rate()})
         logs["skilled/success_rate_opt"] = trackers[0].opt_rate()
         rates = [tr.success_rate() for tr in trackers if tr.success]
         logs["charts/episodic_return"] = float(np.mean(rates)) if rates else float("nan")  # mean success
@@ -927,8 +928,8 @@ def train(args):
     }
     for k in range(2):
         tr = trackers[k]
-        summary[AGENTS[k]] = {"episodes": tr.episodes, "success_rate": tr.success_rate(), "steps_to_goal": tr.steps_to_goal(),
-                              "episodes_to_90_success": tr.episodes_to_90}
+        summary[AGENTS[k]] = {"episodes": tr.episodes, "games": tr.games, "success_rate": tr.success_rate(),
+                              "steps_to_goal": tr.steps_to_goal(), "episodes_to_90_success": tr.episodes_to_90}
     summary["skilled"].update({"success_rate_opt": trackers[0].opt_rate(), "episodes_to_80_success_opt": trackers[0].episodes_to_80_opt})
     with open(os.path.join(run_dir, "summary.json"), "w") as f:
         json.dump(summary, f, indent=2)
@@ -1207,20 +1208,32 @@ def resolve_args(args):
 
 # Metrics -----------------------------------------------------------------------------------------
 class AgentTracker:
-    """Per agent: success rate and steps to the goal over the last 100 episodes, the skilled
-    agent's success through the shortcut (_OPT), and the episodes to 90% success and to 80%
-    success through the shortcut (Table 3.3)."""
+    """Per agent, in the thesis's episode unit: one episode is `games` finished games (its code plays
+    an agent's 3 games as one episode, the success their mean; here they need not end together).
+    Over the last 100 episodes: the success rate, the steps to the goal of the successful games, the
+    skilled agent's success through the shortcut (_OPT); the episodes to 90% success and to 80%
+    through the shortcut (Table 3.3). Per game: the games played and the success of the last 100."""
 
-    def __init__(self):
+    def __init__(self, games=1):
+        self.games_per_episode, self.pending = games, []
         self.success, self.opt, self.steps = deque(maxlen=100), deque(maxlen=100), deque(maxlen=100)
-        self.episodes = 0
+        self.game_success = deque(maxlen=100)
+        self.episodes = self.games = 0
         self.episodes_to_90 = self.episodes_to_80_opt = None
 
     def add(self, success, through_shortcut, length):
+        """One finished game."""
+        self.games += 1
+        self.game_success.append(float(success))
+        self.pending.append((float(success), float(success and through_shortcut), length if success else None))
+        if len(self.pending) < self.games_per_episode:
+            return
+        won, opt, lengths = zip(*self.pending)
+        self.pending = []
         self.episodes += 1
-        self.success.append(float(success))
-        self.opt.append(float(success and through_shortcut))
-        self.steps.append(length if success else None)  # Table 3.3: over the successes among the last 100
+        self.success.append(float(np.mean(won)))
+        self.opt.append(float(np.mean(opt)))
+        self.steps.append([n for n in lengths if n is not None])  # Table 3.3: over the successes
         if self.episodes_to_90 is None and len(self.success) == 100 and self.success_rate() >= 0.9:
             self.episodes_to_90 = self.episodes
         if self.episodes_to_80_opt is None and len(self.opt) == 100 and self.opt_rate() >= 0.8:
@@ -1231,16 +1244,19 @@ class AgentTracker:
 
     def load_state_dict(self, state):
         for k, v in state.items():
-            setattr(self, k, deque(v, maxlen=100) if isinstance(v, list) else v)
+            setattr(self, k, deque(v, maxlen=100) if isinstance(getattr(self, k, None), deque) else v)
 
     def success_rate(self):
         return float(np.mean(self.success)) if self.success else float("nan")
+
+    def game_success_rate(self):
+        return float(np.mean(self.game_success)) if self.game_success else float("nan")
 
     def opt_rate(self):
         return float(np.mean(self.opt)) if self.opt else float("nan")
 
     def steps_to_goal(self):
-        lengths = [n for n in self.steps if n is not None]
+        lengths = [n for episode in self.steps for n in episode]
         return float(np.mean(lengths)) if lengths else float("nan")
 
 

@@ -469,6 +469,23 @@ def test_agent_tracker_table_3_3_metrics():
     assert tr.steps_to_goal() == 50.0 and tr.success_rate() == 1.0 and tr.episodes_to_90 == 100
 
 
+def test_an_episode_is_an_agents_games_as_in_the_thesis():
+    tr = ph.AgentTracker(games=3)
+    tr.add(True, True, 300)
+    tr.add(False, False, 2600)
+    assert tr.episodes == 0 and tr.games == 2 and np.isnan(tr.success_rate())
+    tr.add(True, False, 500)  # the third game closes the episode: success 2/3, _OPT 1/3
+    assert tr.episodes == 1 and tr.success_rate() == pytest.approx(2 / 3) and tr.opt_rate() == pytest.approx(1 / 3)
+    assert tr.steps_to_goal() == 400.0 and tr.game_success_rate() == pytest.approx(2 / 3)
+    for _ in range(99 * 3):
+        tr.add(True, True, 100)
+    assert tr.episodes == 100 and tr.episodes_to_90 == 100 and tr.episodes_to_80_opt == 100
+    assert tr.success_rate() == pytest.approx((2 / 3 + 99) / 100) and tr.opt_rate() == pytest.approx((1 / 3 + 99) / 100)
+    restored = ph.AgentTracker(games=3)
+    restored.load_state_dict(tr.state_dict())
+    assert vars(restored) == vars(tr)
+
+
 def test_intrinsic_return_norm_by_hand():
     norm = ph.IntrinsicReturnNorm(num_envs=1, gamma=0.5)
     out = norm(np.array([[1.0], [1.0]]))
@@ -510,10 +527,13 @@ def test_episode_budget_curiosity_off_truncation_and_pictures(tmp_path, monkeypa
             "--curiosity-off-after-episodes", "5", "--map-interval", "1", "--spawn", "sparse", "--frame-skip", "2",
             "--progress-interval", "1000", "--map-dir", str(tmp_path / "maps"), "--run-name", "e"]
     summary = run_main(ph, argv)
-    # every game is truncated after 4 steps: 4 episodes per agent and update, and the run stops once both have 6
-    assert summary["updates"] == 2 and summary["skilled"]["episodes"] == summary["non_skilled"]["episodes"] == 8
+    # every game is truncated after 4 steps: 4 games per agent and update, 2 episodes of 2 games (the
+    # thesis's unit: an agent's games), and the run stops once both agents have 6 episodes
+    assert summary["updates"] == 3 and summary["skilled"]["episodes"] == summary["non_skilled"]["episodes"] == 6
+    assert summary["skilled"]["games"] == 12
     rows = [json.loads(line) for line in (tmp_path / "runs" / "e" / "metrics.jsonl").read_text().splitlines()]
-    assert [r["skilled/beta"] for r in rows] == [pytest.approx(1 / 3), 0.0]  # 4 episodes, then 8 >= 5
+    assert [r["skilled/beta"] for r in rows] == [pytest.approx(1 / 3), pytest.approx(1 / 3), 0.0]  # 2, 4, then 6 >= 5
+    assert [r["skilled/games"] for r in rows] == [4, 8, 12]
     assert (tmp_path / "runs" / "e" / "value_diff.png").exists()
     assert np.isfinite(np.load(tmp_path / "runs" / "e" / "value_diff.npy")).sum() > 0
 
