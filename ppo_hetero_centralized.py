@@ -12,7 +12,7 @@ one more action: crouch + forward (Setups 1, 2: a low corridor) or USE (Setup 3:
              uvfa:        centralized, fed the agent id and the action taken a_t, LSTM(128)
                           (Eq. 3.5, Table 3.1)
     curiosity (--curiosity none|independent|centralized, --curiosity-type counts|rnd):
-      counts r_int = 1/sqrt(N(key)), key the agent's cell after the step in a 30 x 26 grid, or the
+      counts r_int = 1/sqrt(N(key)), key the agent's cell after the step in a 30 x 35 grid, or the
       cell before it and the action (--curiosity-input state-action); rnd ||f(o') - f_t(o')||^2 on
       the newest frame, standardised and clipped (Eq. 3.7); both divided by sigma(G_int) (Eq. 3.6)
     --tree-filter (Sec. 3.3.2.2): the skilled agent's steps up to its last one that the
@@ -97,9 +97,11 @@ class Args:
 
     # Environment
     setup: Literal[1, 2, 3] = 3
-    """1, 2: a low corridor that only crouching passes (two placements); 3: a door that opens with USE"""
-    spawn: Literal["dense", "sparse", "very-sparse"] = "dense"
-    """start spot: dense = one of 17 random spots, sparse = the start room, very-sparse = the far alcove"""
+    """1, 2: a low corridor that only crouching passes (two placements); 3: the thesis's extended map, a
+    door that USE opens from one side only"""
+    spawn: Optional[Literal["dense", "sparse", "very-sparse"]] = None
+    """start: dense = one of 17 spots, sparse = the start room, very-sparse = the far alcove (Setup 3: the
+    far room, facing north, the thesis's); default very-sparse in Setup 3, dense in Setups 1, 2"""
     max_episode_steps: Optional[int] = None
     """agent steps before an episode is truncated; default 2100 (Setups 1, 2) or 2600 (Setup 3)"""
     num_envs_per_agent: Optional[int] = None
@@ -157,9 +159,9 @@ class Args:
 
 
 # Environment ---------------------------------------------------------------------------------------
-MAP_X0, MAP_Y0, CELL = 160.0, -704.0, 32.0  # map bounds x 160..1120, y -704..128: 30 x 26 cells
-GRID = (30, 26)
-GOAL_XY = (1040.0, -352.0)
+MAP_X0, MAP_Y0, CELL = 160.0, -976.0, 32.0  # x 160..1120, y -976..128 (Setup 3's extended map): 30 x 35 cells
+GRID = (30, 35)
+GOAL_XY = {1: (1040.0, -352.0), 2: (1040.0, -352.0), 3: (1040.0, -466.0)}  # the armour
 
 
 def special_box(setup):
@@ -172,7 +174,7 @@ def in_box(x, y, box, margin=0.0):
 
 
 def cell_of(x, y):
-    """The (column, row) of a position in the 30 x 26 grid of 32 x 32-unit cells."""
+    """The (column, row) of a position in the 30 x 35 grid of 32 x 32-unit cells."""
     return (min(max(int((x - MAP_X0) // CELL), 0), GRID[0] - 1), min(max(int((y - MAP_Y0) // CELL), 0), GRID[1] - 1))
 
 
@@ -244,7 +246,7 @@ class MyWayHome(gym.Env):
             self.screen = state.screen_buffer
         frame = self.rows @ state.screen_buffer.astype(np.float32) @ self.cols / 255.0
         x, y = state.game_variables[:2]
-        door = state.sectors[len(state.sectors) - 2].ceiling_height if state.sectors else 0.0
+        door = 128.0 - state.sectors[-1].floor_height if state.sectors else 0.0  # Setup 3: how far it is open
         self.last = (frame, float(x), float(y), float(door))
         return self.last
 
@@ -261,7 +263,7 @@ class MyWayHome(gym.Env):
         reward = self.game.make_action(self.actions[int(action)], self.frame_skip)
         terminated = self.game.is_episode_finished()
         if terminated:  # at the goal; the frame is never used (no bootstrap from a terminal)
-            frame, (x, y), door = self.last[0], GOAL_XY, self.last[3]
+            frame, (x, y), door = self.last[0], GOAL_XY[self.setup], self.last[3]
         else:
             frame, x, y, door = self._read()
         shortcut = in_box(x, y, self.box, margin=16.0)
@@ -940,11 +942,12 @@ def train(args):
 # ===== Run management (skip on first reading): maps, checks, metrics, signals, logging, checkpoints
 # Maps ----------------------------------------------------------------------------------------
 STOCK_WAD = os.path.join(os.path.dirname(vizdoom.__file__), "scenarios", "my_way_home.wad")
+MAP_VERSION = 2  # in the cached maps' names: a change to the maps must not reuse old files
 STAND_CEILING, LOW_CEILING = 128, 40  # standing needs >= 56 units of headroom, crouched >= 28
 # spawn: (first map spot tid, number of spots) the map's ENTER script draws the start from
 SPAWNS = {"dense": (10, 17), "sparse": (10, 1), "very-sparse": (15, 1)}
 # Corridors: boxes (x0, x1, y0, y1, kind) laid end to end; "open" has the rooms' height, "low"
-# a ceiling that only a crouching agent passes, "door" a door that opens with USE. Only a
+# a ceiling that only a crouching agent passes, "block" a solid block that USE lowers. Only a
 # 64-unit section is low: crouched movement is half speed, and a long low corridor would not
 # be a shortcut.
 CORRIDORS = {
@@ -952,8 +955,16 @@ CORRIDORS = {
     1: [(768, 832, -208, -144, "open"), (832, 896, -208, -144, "low"), (896, 960, -208, -144, "open")],
     # bottom room's east wall -> under the goal alcove, into it through its south wall
     2: [(544, 736, -480, -416, "open"), (736, 800, -480, -416, "low"), (800, 1056, -480, -416, "open")],
-    3: [(768, 856, -208, -144, "open"), (856, 872, -208, -144, "door"), (872, 960, -208, -144, "open")],
+    # the same place as Setup 1, closed by a block that USE from the middle-right room lowers
+    3: [(768, 960, -208, -144, "block")],
 }
+# Setup 3, the thesis's extended map (Fig. 3.10), as the author's published WAD has it: stock
+# walls moved (y from, y to, for x in x0..x1), rooms added south of the bottom-left alcove (the
+# far spawn room last) and a side branch east of the first, the armour moved down the goal alcove.
+SETUP3_MOVES = [(-544, -528, 384, 576), (-384, -368, 384, 544), (-416, -544, 992, 1088)]
+SETUP3_ROOMS = [[(576, 736, -752, -592, "open"), (624, 688, -816, -752, "open"), (576, 736, -976, -816, "open")],
+                [(736, 800, -704, -640, "open"), (800, 864, -704, -560, "open")]]
+SETUP3_THINGS = {"22": (1040.0, -466.0, 180), "10": (656.0, -896.0, 90)}  # armour, spawn spot: x, y, angle
 
 
 def read_wad(path):
@@ -1038,15 +1049,15 @@ def on_segment(p, a, b):
     return None
 
 
-def add_corridor(m, boxes, wall="STARTAN2", door="BIGDOOR2"):
+def add_corridor(m, boxes, wall="STARTAN2"):
     """Carve axis-aligned boxes (one sector each) into the void around the rooms. A box edge on
     a room's one-sided wall becomes a two-sided line into that room, an edge shared by two boxes
     a two-sided line between them, any other edge a new wall. Returns the boxes' sectors."""
     first = len(m.sectors)
     for x0, x1, y0, y1, kind in boxes:
-        sector = {**m.sectors[0], "heightceiling": str({"open": STAND_CEILING, "low": LOW_CEILING, "door": 0}[kind])}
-        if kind == "door":
-            sector["id"] = "1"  # the tag that the door lines open
+        sector = {**m.sectors[0], "heightceiling": str({"open": STAND_CEILING, "low": LOW_CEILING}.get(kind, 128))}
+        if kind == "block":  # floor at the ceiling: solid until lowered; tag 1 for the line that lowers it
+            sector.update({"heightfloor": "128", "id": "1"})
         m.sectors.append(sector)
     done = set()
     for b, (x0, x1, y0, y1, kind) in enumerate(boxes):
@@ -1064,11 +1075,11 @@ def add_corridor(m, boxes, wall="STARTAN2", door="BIGDOOR2"):
                 q = (a[0] + t1 * (c[0] - a[0]), a[1] + t1 * (c[1] - a[1]))
                 if frozenset((p, q)) not in done:
                     done.add(frozenset((p, q)))
-                    _place_segment(m, p, q, first + b, boxes, first, kind, wall, door)
+                    _place_segment(m, p, q, first + b, boxes, first, wall)
     return list(range(first, len(m.sectors)))
 
 
-def _place_segment(m, p, q, sector, boxes, first, kind, wall, door):
+def _place_segment(m, p, q, sector, boxes, first, wall):
     """One piece p->q of a box's edge (the box on its left): a portal into a room, a line to the
     neighbouring box, or a wall. Lines run q->p so that the box is on their front (right) side."""
     mid = ((p[0] + q[0]) / 2, (p[1] + q[1]) / 2)
@@ -1084,47 +1095,75 @@ def _place_segment(m, p, q, sector, boxes, first, kind, wall, door):
         line.pop("blocking", None)
         line["twosided"] = "true"
         room_side = m.sides[int(line["sidefront"])]
-        room_side["texturetop"] = room_side.pop("texturemiddle", f'"{wall}"')
+        room_side["texturetop"] = room_side["texturebottom"] = room_side.pop("texturemiddle", f'"{wall}"')
         line["sideback"] = str(m.side(sector, texturetop=wall))
         return
-    for other, (x0, x1, y0, y1, other_kind) in enumerate(boxes):
+    for other, (x0, x1, y0, y1, _) in enumerate(boxes):
         if first + other != sector and x0 <= mid[0] <= x1 and y0 <= mid[1] <= y1:
             front, back = m.side(sector, texturetop=wall), m.side(first + other, texturetop=wall)
-            line = {"v1": str(m.vertex(*q)), "v2": str(m.vertex(*p)), "twosided": "true",
-                    "sidefront": str(front), "sideback": str(back)}
-            if "door" in (kind, other_kind):
-                # Door_Open (11) on the sectors tagged 1, speed 64, from either side; it stays open
-                line.update({"special": "11", "arg0": "1", "arg1": "64", "playeruse": "true", "playeruseback": "true"})
-                m.sides[back if kind == "door" else front]["texturetop"] = f'"{door}"'
-            m.lines.append(line)
+            m.lines.append({"v1": str(m.vertex(*q)), "v2": str(m.vertex(*p)), "twosided": "true",
+                            "sidefront": str(front), "sideback": str(back)})
             return
     m.lines.append({"v1": str(m.vertex(*q)), "v2": str(m.vertex(*p)), "blocking": "true",
                     "sidefront": str(m.side(sector, texturemiddle=wall))})
 
 
-def patch_spawn(behavior, start, count):
-    """Make the compiled ENTER script draw the start among map spots start..start+count-1. Its
-    "MINI" chunk holds the map's variables: armour_x, armour_tid, map_point_start_id, map_points."""
+def patch_spawn(behavior, start, count, angle=None):
+    """Make the compiled ENTER script draw the start among map spots start..start+count-1 (its "MINI"
+    chunk holds the map's variables: armour_x, armour_tid, map_point_start_id, map_points) and, with
+    an angle (a fraction of a turn), face it: SetActorAngle(0, random(0.0, 1.0)) becomes
+    SetActorAngle(0, angle), the same number of bytes (push 0; push the angle; two no-ops)."""
     i = behavior.find(b"MINI")
     if i < 0 or struct.unpack_from("<ii", behavior, i + 16) != (22, 10):
         raise ValueError("my_way_home.wad's BEHAVIOR lump is not the one this script knows")
-    return behavior[:i + 20] + struct.pack("<ii", start, count) + behavior[i + 28:]
+    behavior = behavior[:i + 20] + struct.pack("<ii", start, count) + behavior[i + 28:]
+    if angle is not None:
+        draw = bytes.fromhex("b00000" "0300000100" "39")  # push 0, 0.0; push 1.0; random
+        assert behavior.count(draw) == 1
+        behavior = behavior.replace(draw, bytes.fromhex("a700") + b"\x03" + struct.pack("<i", round(angle * 65536)) + b"\0\0")
+    return behavior
+
+
+def extend_setup3(m):
+    """The stock map made into the thesis's Setup 3 map (SETUP3_*); the door block comes after."""
+    for v in m.vertices:
+        x, y = float(v["x"]), float(v["y"])
+        for y_from, y_to, x0, x1 in SETUP3_MOVES:
+            if y == y_from and x0 <= x <= x1:
+                v["y"] = f"{y_to:.3f}"
+    for boxes in SETUP3_ROOMS:
+        add_corridor(m, boxes)
+    for thing in m.blocks["thing"]:
+        if thing.get("id") in SETUP3_THINGS:
+            x, y, angle = SETUP3_THINGS[thing["id"]]
+            thing.update({"x": f"{x:.3f}", "y": f"{y:.3f}", "angle": str(angle)})
 
 
 def build_map(path, setup, spawn, extra_spot=None):
     """Write the WAD of a setup and spawn setting. extra_spot = (x, y, tid) adds a map spot (tests)."""
     lumps = dict(read_wad(STOCK_WAD))
     m = UdmfMap(lumps["TEXTMAP"].decode())
-    add_corridor(m, CORRIDORS[setup])
+    if setup == 3:
+        extend_setup3(m)
+    block = add_corridor(m, CORRIDORS[setup])[0]  # the last sector: MyWayHome reads its floor
+    if setup == 3:  # Floor_LowerToNearest (22) on tag 1, speed 64, by USE from the middle-right room only
+        for line in m.lines:
+            back = m.sides[int(line["sideback"])]["sector"] if "sideback" in line else None
+            if back == str(block) and m.xy(int(line["v1"]))[0] == 768.0:
+                line.update({"special": "22", "arg0": "1", "arg1": "64", "playeruse": "true"})
+                m.sides[int(line["sidefront"])]["texturebottom"] = '"BIGDOOR2"'
     start, count = SPAWNS[spawn]
+    angle = 0.25 if setup == 3 and spawn == "very-sparse" else None  # the thesis's fixed start, facing north
+    if setup == 3 and spawn == "very-sparse":
+        start = 10  # moved to the far room
     if extra_spot is not None:
         x, y, start = extra_spot
-        count = 1
+        count, angle = 1, None
         m.blocks["thing"].append({"id": str(start), "x": f"{x:.3f}", "y": f"{y:.3f}", "angle": "0", "type": "9001",
                                   **{k: "true" for k in ("skill1", "skill2", "skill3", "skill4", "skill5", "single")}})
     # no ZNODES: they would not match the new geometry (the engine then hangs); it rebuilds them
     write_wad(path, [("MAP01", b""), ("TEXTMAP", m.text().encode()),
-                     ("BEHAVIOR", patch_spawn(lumps["BEHAVIOR"], start, count)),
+                     ("BEHAVIOR", patch_spawn(lumps["BEHAVIOR"], start, count, angle)),
                      ("DIALOGUE", lumps["DIALOGUE"]), ("SCRIPTS", lumps["SCRIPTS"]), ("ENDMAP", b"")])
     return m
 
@@ -1132,7 +1171,7 @@ def build_map(path, setup, spawn, extra_spot=None):
 def map_path(args):
     folder = args.map_dir or os.path.join(os.path.expanduser("~"), ".cache", "ppo_hetero_centralized")
     os.makedirs(folder, exist_ok=True)
-    path = os.path.join(folder, f"my_way_home_setup{args.setup}_{args.spawn}.wad")
+    path = os.path.join(folder, f"my_way_home_v{MAP_VERSION}_setup{args.setup}_{args.spawn}.wad")
     if not os.path.exists(path):
         build_map(path, args.setup, args.spawn)
     return path
@@ -1159,6 +1198,10 @@ def resolve_args(args):
     if args.curiosity_type is None:  # Sec. 3.4.1: RND in case study 1 (Setups 1, 2, state-only presets)
         state_only = args.curiosity_input == "state" and not args.tree_filter
         args.curiosity_type = "rnd" if args.setup in (1, 2) and state_only else "counts"
+    if args.spawn is None:
+        args.spawn = "very-sparse" if args.setup == 3 else "dense"
+    if args.setup == 3 and args.spawn == "sparse":
+        raise ConfigError("--setup 3 (the thesis's extended map) has --spawn very-sparse (the thesis's) or dense")
     if args.max_episode_steps is None:
         args.max_episode_steps = 2600 if args.setup == 3 else 2100
     if args.num_envs_per_agent is None:

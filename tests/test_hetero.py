@@ -74,7 +74,9 @@ def test_every_sidedef_is_used_once(setup, tmp_path):
     m = ph.build_map(str(tmp_path / "m.wad"), setup, "dense")
     used = sorted(int(line[k]) for line in m.lines for k in ("sidefront", "sideback") if k in line)
     assert used == list(range(len(m.sides)))
-    assert len(m.sectors) == 18 + 3  # the stock map and the corridor's three boxes
+    # the stock map and the corridor's three boxes; Setup 3: five rooms and the door block (24, as
+    # the author's published map)
+    assert len(m.sectors) == {1: 18 + 3, 2: 18 + 3, 3: 24}[setup]
 
 
 @pytest.mark.parametrize("setup, start, angle, passed", [
@@ -103,6 +105,32 @@ def test_the_door_stays_shut_when_only_pushed(game_at):
     env = game_at(3, True, 700, -176, 0)
     info, _ = walk(env, FORWARD, 40)
     assert info["x"] < ph.special_box(3)[0]
+
+
+def test_the_door_opens_from_the_middle_right_room_only(game_at):
+    env = game_at(3, True, 1000, -176, 180)  # in the right room, facing the block
+    walk(env, FORWARD, 12)
+    _, specials = walk(env, USE_OR_CROUCH, 3)
+    info, _ = walk(env, FORWARD, 40)
+    assert not any(specials) and info["x"] > ph.special_box(3)[1]  # USE did nothing: still in the right room
+
+
+def test_setup_3_starts_in_the_far_room_facing_north(tmp_path):
+    wad = str(tmp_path / "s3.wad")
+    ph.build_map(wad, 3, "very-sparse")
+    env = ph.MyWayHome(wad, 3, True)
+    try:
+        for seed in (1, 2, 3):
+            _, info = env.reset(seed=seed)
+            angle = env.game.get_game_variable(vizdoom.GameVariable.ANGLE)
+            assert (round(info["x"]), round(info["y"]), round(angle)) == (656, -896, 90)
+    finally:
+        env.close()
+
+
+def test_setup_3_spawns_very_sparse_by_default():
+    assert ph.resolve_args(ph.Args(setup=3)).spawn == "very-sparse"
+    assert ph.resolve_args(ph.Args(setup=1)).spawn == "dense"
 
 
 @pytest.mark.parametrize("spawn, where", [("sparse", (240, -176)), ("very-sparse", (544, -672))])
@@ -154,12 +182,12 @@ def test_the_non_skilled_agent_has_no_special_action(setup, special, tmp_path):
 
 
 def test_cells_and_keys():
-    assert ph.cell_of(160.0, -704.0) == (0, 0)
-    assert ph.cell_of(1119.9, 127.9) == (29, 25)
-    assert ph.cell_of(240.0, -176.0) == (2, 16)  # (80 // 32, 528 // 32)
+    assert ph.cell_of(160.0, -976.0) == (0, 0)  # Setup 3's extended map's corner
+    assert ph.cell_of(1119.9, 127.9) == (29, 34)
+    assert ph.cell_of(240.0, -176.0) == (2, 25)  # (80 // 32, 800 // 32)
     assert ph.cell_of(5000.0, -5000.0) == (29, 0)  # clipped to the grid
-    assert ph.count_key((2, 16), 3, (3, 16), state_action=False) == (3, 16, 0)
-    assert ph.count_key((2, 16), 3, (3, 16), state_action=True) == (2, 16, 3)
+    assert ph.count_key((2, 25), 3, (3, 25), state_action=False) == (3, 25, 0)
+    assert ph.count_key((2, 25), 3, (3, 25), state_action=True) == (2, 25, 3)
 
 
 def test_counts_bonus_and_sharing():
@@ -231,6 +259,7 @@ def test_setup_defaults():
     (["--tree-filter", "True", "--curiosity", "independent"], "--tree-filter needs --curiosity centralized"),
     (["--curiosity-type", "rnd", "--tree-filter", "False"], "--curiosity-input state-action needs --curiosity-type counts"),
     (["--gamma", "1.5"], "--gamma must be in [0, 1]"),
+    (["--setup", "3", "--spawn", "sparse"], "--setup 3 (the thesis's extended map) has --spawn very-sparse"),
 ])
 def test_bad_input_is_one_line(argv, message, capsys, monkeypatch):
     monkeypatch.setattr(ph, "make_envs", ph.make_agent_envs, raising=False)  # the helper patches make_envs
@@ -260,9 +289,9 @@ def test_smoke_runs(extra, tmp_path, monkeypatch):
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert len(rows) == 2 and "skilled/success_rate" in rows[-1] and "non_skilled/entropy" in rows[-1]
     visits = np.load(run / "visits_skilled.npy")
-    assert visits.shape == (30, 26) and visits.sum() == 32
+    assert visits.shape == (30, 35) and visits.sum() == 32
     for name in ("visits_non_skilled", "value_diff", "advantage_dominance_skilled", "advantage_dominance_non_skilled"):
-        assert np.load(run / f"{name}.npy").shape == (30, 26)
+        assert np.load(run / f"{name}.npy").shape == (30, 35)
 
 
 def test_bf16_trunk_is_close_to_float32_and_keeps_float32_weights():
@@ -399,7 +428,7 @@ def walking_distance(m, start, goal, skilled, step=8.0, radius=15.0):
     step costs 2 (half speed), the low section and the door are the skilled agent's only.
     A grid point must be `radius` from any blocking wall (the player is 32 units wide)."""
     import heapq
-    xs, ys = np.arange(160.0, 1120.0, step) + step / 2, np.arange(-704.0, 128.0, step) + step / 2
+    xs, ys = np.arange(160.0, 1120.0, step) + step / 2, np.arange(-976.0, 128.0, step) + step / 2
     px, py = np.meshgrid(xs, ys, indexing="ij")
     ends = [m.ends(i) for i in range(len(m.lines))]
     cost = np.full(px.shape, np.inf)
@@ -424,7 +453,7 @@ def walking_distance(m, start, goal, skilled, step=8.0, radius=15.0):
         d = np.array([x2 - x1, y2 - y1])
         t = np.clip(((px - x1) * d[0] + (py - y1) * d[1]) / (d @ d), 0, 1)
         cost[np.hypot(px - (x1 + t * d[0]), py - (y1 + t * d[1])) < radius] = np.inf
-    node = lambda x, y: (int((x - 160) // step), int((y + 704) // step))  # noqa: E731
+    node = lambda x, y: (int((x - 160) // step), int((y + 976) // step))  # noqa: E731
     src, dst = node(*start), node(*goal)
     best, heap = {src: 0.0}, [(0.0, src)]
     while heap:
@@ -448,10 +477,17 @@ def walking_distance(m, start, goal, skilled, step=8.0, radius=15.0):
 def test_the_shortcut_is_shorter_for_the_skilled_agent_only(setup, tmp_path):
     stock = ph.UdmfMap(dict(ph.read_wad(ph.STOCK_WAD))["TEXTMAP"].decode())
     m = ph.build_map(str(tmp_path / "m.wad"), setup, "very-sparse")
-    start = (544.0, -672.0)  # the very sparse spawn
-    normal = walking_distance(stock, start, ph.GOAL_XY, skilled=False)
-    assert np.isfinite(normal) and walking_distance(m, start, ph.GOAL_XY, skilled=False) == normal
-    assert walking_distance(m, start, ph.GOAL_XY, skilled=True) < 0.85 * normal  # crouching counted at half speed
+    goal = ph.GOAL_XY[setup]
+    if setup == 3:  # the extended map: the far start; without the door the route is the non-skilled one
+        start = ph.SETUP3_THINGS["10"][:2]
+        normal = walking_distance(m, start, goal, skilled=False)
+        assert normal > walking_distance(stock, (544.0, -672.0), ph.GOAL_XY[1], skilled=False) + 300  # farther
+    else:
+        start = (544.0, -672.0)  # the very sparse spawn
+        normal = walking_distance(stock, start, goal, skilled=False)
+        assert walking_distance(m, start, goal, skilled=False) == normal
+    assert np.isfinite(normal)
+    assert walking_distance(m, start, goal, skilled=True) < 0.85 * normal  # crouching counted at half speed
 
 
 def test_agent_tracker_table_3_3_metrics():
@@ -524,7 +560,7 @@ def test_rnd_input_standardised_clipped_shared_and_bonus_is_feature_mse():
 def test_episode_budget_curiosity_off_truncation_and_pictures(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     argv = ["--num-steps", "8", "--num-envs-per-agent", "2", "--max-episode-steps", "4", "--total-episodes", "6",
-            "--curiosity-off-after-episodes", "5", "--map-interval", "1", "--spawn", "sparse", "--frame-skip", "2",
+            "--curiosity-off-after-episodes", "5", "--map-interval", "1", "--frame-skip", "2",
             "--progress-interval", "1000", "--map-dir", str(tmp_path / "maps"), "--run-name", "e"]
     summary = run_main(ph, argv)
     # every game is truncated after 4 steps: 4 games per agent and update, 2 episodes of 2 games (the
