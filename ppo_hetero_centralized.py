@@ -2,7 +2,8 @@
 
 Thesis: A. Andres, "Intrinsic motivation for sample efficiency in RL" (2023), ch. 3 (Secs. 3.3, 3.4).
 Two agents learn the same modified "My Way Home" map in their own games; the skilled agent has
-one more action: crouch + forward (Setups 1, 2: a low corridor) or USE (Setup 3: a door).
+one more action: crouch + forward (Setups 1, 2: a low corridor) or USE (Setup 3: a door that
+opens from one side, on the thesis's extended map).
 
     A = A_ext + beta * A_int, beta = 1/3, one GAE per stream (used as it is)           (Eq. 3.2)
     --critic independent: V_ext(s), V_int(s) per agent (Setup 3: an LSTM(128) fed a_t, Table 3.1)
@@ -23,7 +24,7 @@ CC_CC_sh_action_filter (default); a centralized critic is uvfa in Setup 3, centr
 1, 2; explicit flags override a preset. Frames: 42x42 grayscale, 4 stacked, action repeat 4;
 reward 1 at the goal; the episode cap is a truncation (bootstrapped), the goal a terminal.
 
-Usage:  python ppo_hetero_centralized.py --setup 3 --spawn dense
+Usage:  python ppo_hetero_centralized.py   (Setup 3, the thesis's extended map, far fixed start)
 Docs:   docs/hetero_centralized.md. The maps (built from the stock WAD on first use), checks,
 metrics, checkpoints and logging are in the appendix after the "# =====" line.
 """

@@ -15,7 +15,7 @@ when it ends; after the PPO update the dynamics take --im-epochs steps on the wh
 their own Adam. One value head, one GAE (Eq. 2.18). --int-reward-norm divides by sigma(G_int)
 (Eq. 3.6); off, as the thesis's code (docs/icm.md says what it measured).
 
-PPO defaults are the thesis's ch. 4 values (see ppo_counts.py).
+PPO defaults are ppo_counts.py's (the thesis's ch. 4 values but c1).
 
 Usage:  python ppo_icm.py --env MiniGrid-MultiRoom-N7-S4-v0 --episodic-scaling first
 Docs:   docs/icm.md. Checks, checkpoints, signals, logging and evaluation are in the appendix.
@@ -104,36 +104,6 @@ class Args:
 
 # [shared:env] -------------------------------------------------------------------------------
 # Identical in every MiniGrid script of this repo (tests/test_shared_blocks.py checks it).
-class FullStateKey(gym.Wrapper):
-    """Adds info["state_key"] (--count-key grid): the full grid, the agent's position and
-    direction and the carried object, as bytes."""
-
-    def _key(self):
-        env = self.env.unwrapped
-        carrying = env.carrying.encode() if env.carrying is not None else (0, 0, 0)
-        pose = np.array([*env.agent_pos, env.agent_dir, *carrying], np.uint8)
-        return env.grid.encode().tobytes() + pose.tobytes()
-
-    def reset(self, **kwargs):
-        obs, info = self.env.reset(**kwargs)
-        info["state_key"] = self._key()
-        return obs, info
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        info["state_key"] = self._key()
-        return obs, reward, terminated, truncated, info
-
-
-def state_keys(args, real_next_obs, final_infos, infos):
-    """The count key of each env's real s': its 7x7x3 view, or with --count-key grid its full grid
-    state (from final_info where the episode ended, not the reset state's)."""
-    if args.count_key == "grid":
-        return [fi["state_key"] if fi is not None else infos["state_key"][i]
-                for i, fi in enumerate(final_infos)]
-    return [o.tobytes() for o in real_next_obs]
-
-
 def env_seeds(seed, num_envs, offset=0):
     """Env i gets seed + 10000 * i (as the thesis's code); offset moves a resumed run to new levels."""
     return [seed + 10000 * i + offset for i in range(num_envs)]
@@ -153,12 +123,6 @@ def split_autoreset(next_obs, terminated, truncated, infos):
             real_next_obs[i] = infos["final_obs"][i]
             final_infos[i] = _info_of_env(infos["final_info"], i)
     return real_next_obs, final_infos, done
-
-
-def _info_of_env(info, i):
-    """Env i's entries of a batched (nested) vector-env info dict: those its '_key' masks set."""
-    return {k: _info_of_env(v, i) if isinstance(v, dict) else v[i]
-            for k, v in info.items() if not k.startswith("_") and info.get("_" + k, np.ones(i + 1, bool))[i]}
 
 
 # [/shared:env] ------------------------------------------------------------------------------
@@ -657,6 +621,47 @@ def check_args(args):
     for name in ("forward_coef", "inverse_coef"):
         if getattr(args, name) < 0:
             raise ConfigError(f"--{name.replace('_', '-')} must not be negative, got {getattr(args, name)}")
+
+
+# [shared:env_details] -----------------------------------------------------------------------
+# Identical in every MiniGrid script of this repo: the env helpers train calls.
+def state_keys(args, real_next_obs, final_infos, infos):
+    """The count key of each env's real s': its 7x7x3 view, or with --count-key grid its full grid
+    state (from final_info where the episode ended, not the reset state's)."""
+    if args.count_key == "grid":
+        return [fi["state_key"] if fi is not None else infos["state_key"][i]
+                for i, fi in enumerate(final_infos)]
+    return [o.tobytes() for o in real_next_obs]
+
+
+class FullStateKey(gym.Wrapper):
+    """Adds info["state_key"] (--count-key grid): the full grid, the agent's position and
+    direction and the carried object, as bytes."""
+
+    def _key(self):
+        env = self.env.unwrapped
+        carrying = env.carrying.encode() if env.carrying is not None else (0, 0, 0)
+        pose = np.array([*env.agent_pos, env.agent_dir, *carrying], np.uint8)
+        return env.grid.encode().tobytes() + pose.tobytes()
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        info["state_key"] = self._key()
+        return obs, info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        info["state_key"] = self._key()
+        return obs, reward, terminated, truncated, info
+
+
+def _info_of_env(info, i):
+    """Env i's entries of a batched (nested) vector-env info dict: those its '_key' masks set."""
+    return {k: _info_of_env(v, i) if isinstance(v, dict) else v[i]
+            for k, v in info.items() if not k.startswith("_") and info.get("_" + k, np.ones(i + 1, bool))[i]}
+
+
+# [/shared:env_details] ----------------------------------------------------------------------
 
 
 # [shared:run] -------------------------------------------------------------------------------

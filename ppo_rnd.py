@@ -3,7 +3,7 @@
 Thesis: A. Andres, "Intrinsic motivation for sample efficiency in RL" (2023), ch. 4 (Secs. 2.3.1,
 4.1; Eqs. 3.6, 3.7); RND as in Burda et al. (2018).
 
-    r_int_t = (1/K) sum_k (f_hat(x_{t+1})_k - f(x_{t+1})_k)^2                        RND
+    r_int_t = (1/D) sum_d (f_hat(x_{t+1})_d - f(x_{t+1})_d)^2  (D features)          RND
       x = clip((s - mu) / sigma, -5, 5)  (Eq. 3.7, --rnd-obs-norm; mu, sigma from random play,
           then every rollout's s')
       episodic scaling: ep / sqrt(N_ep(s')) (Eq. 4.4), first * 1[N_ep(s') == 1] (Eq. 4.5), then
@@ -15,10 +15,10 @@ trained to match it, so the error is large on unfamiliar states. The bonuses of 
 computed in one batch when it ends; after the PPO update the predictor takes --im-epochs steps on
 the whole rollout with its own Adam. One value head, one GAE (Eq. 2.18).
 
-PPO defaults are the thesis's ch. 4 values (see ppo_counts.py). Where this file differs from the
+PPO defaults are ppo_counts.py's (the thesis's ch. 4 values but c1). Where this file differs from the
 thesis's code (the why in docs/rnd.md): Eq. 3.7 and Eq. 3.6 are on by default (its ch. 4 runs use
 raw bonuses: --no-rnd-obs-norm --no-int-reward-norm); the bonus is the mean squared error over
-the K features, as that code (RIDE and NovelD take an L2 norm).
+the D features, as that code (RIDE and NovelD take an L2 norm).
 
 Usage:  python ppo_rnd.py --env MiniGrid-MultiRoom-N7-S4-v0 --episodic-scaling first
 Docs:   docs/rnd.md. Checks, checkpoints, signals, logging and evaluation are in the appendix.
@@ -111,36 +111,6 @@ class Args:
 
 # [shared:env] -------------------------------------------------------------------------------
 # Identical in every MiniGrid script of this repo (tests/test_shared_blocks.py checks it).
-class FullStateKey(gym.Wrapper):
-    """Adds info["state_key"] (--count-key grid): the full grid, the agent's position and
-    direction and the carried object, as bytes."""
-
-    def _key(self):
-        env = self.env.unwrapped
-        carrying = env.carrying.encode() if env.carrying is not None else (0, 0, 0)
-        pose = np.array([*env.agent_pos, env.agent_dir, *carrying], np.uint8)
-        return env.grid.encode().tobytes() + pose.tobytes()
-
-    def reset(self, **kwargs):
-        obs, info = self.env.reset(**kwargs)
-        info["state_key"] = self._key()
-        return obs, info
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        info["state_key"] = self._key()
-        return obs, reward, terminated, truncated, info
-
-
-def state_keys(args, real_next_obs, final_infos, infos):
-    """The count key of each env's real s': its 7x7x3 view, or with --count-key grid its full grid
-    state (from final_info where the episode ended, not the reset state's)."""
-    if args.count_key == "grid":
-        return [fi["state_key"] if fi is not None else infos["state_key"][i]
-                for i, fi in enumerate(final_infos)]
-    return [o.tobytes() for o in real_next_obs]
-
-
 def env_seeds(seed, num_envs, offset=0):
     """Env i gets seed + 10000 * i (as the thesis's code); offset moves a resumed run to new levels."""
     return [seed + 10000 * i + offset for i in range(num_envs)]
@@ -160,12 +130,6 @@ def split_autoreset(next_obs, terminated, truncated, infos):
             real_next_obs[i] = infos["final_obs"][i]
             final_infos[i] = _info_of_env(infos["final_info"], i)
     return real_next_obs, final_infos, done
-
-
-def _info_of_env(info, i):
-    """Env i's entries of a batched (nested) vector-env info dict: those its '_key' masks set."""
-    return {k: _info_of_env(v, i) if isinstance(v, dict) else v[i]
-            for k, v in info.items() if not k.startswith("_") and info.get("_" + k, np.ones(i + 1, bool))[i]}
 
 
 # [/shared:env] ------------------------------------------------------------------------------
@@ -731,6 +695,47 @@ def check_args(args):
         raise ConfigError(f"--im-epochs must be positive, got {args.im_epochs}")
     if args.obs_norm_init_steps < 0:
         raise ConfigError(f"--obs-norm-init-steps must not be negative, got {args.obs_norm_init_steps}")
+
+
+# [shared:env_details] -----------------------------------------------------------------------
+# Identical in every MiniGrid script of this repo: the env helpers train calls.
+def state_keys(args, real_next_obs, final_infos, infos):
+    """The count key of each env's real s': its 7x7x3 view, or with --count-key grid its full grid
+    state (from final_info where the episode ended, not the reset state's)."""
+    if args.count_key == "grid":
+        return [fi["state_key"] if fi is not None else infos["state_key"][i]
+                for i, fi in enumerate(final_infos)]
+    return [o.tobytes() for o in real_next_obs]
+
+
+class FullStateKey(gym.Wrapper):
+    """Adds info["state_key"] (--count-key grid): the full grid, the agent's position and
+    direction and the carried object, as bytes."""
+
+    def _key(self):
+        env = self.env.unwrapped
+        carrying = env.carrying.encode() if env.carrying is not None else (0, 0, 0)
+        pose = np.array([*env.agent_pos, env.agent_dir, *carrying], np.uint8)
+        return env.grid.encode().tobytes() + pose.tobytes()
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        info["state_key"] = self._key()
+        return obs, info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        info["state_key"] = self._key()
+        return obs, reward, terminated, truncated, info
+
+
+def _info_of_env(info, i):
+    """Env i's entries of a batched (nested) vector-env info dict: those its '_key' masks set."""
+    return {k: _info_of_env(v, i) if isinstance(v, dict) else v[i]
+            for k, v in info.items() if not k.startswith("_") and info.get("_" + k, np.ones(i + 1, bool))[i]}
+
+
+# [/shared:env_details] ----------------------------------------------------------------------
 
 
 # [shared:run] -------------------------------------------------------------------------------

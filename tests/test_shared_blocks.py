@@ -8,7 +8,7 @@ import pytest
 
 from conftest import ROOT
 
-MINIGRID_BLOCKS = {"env", "networks", "run"}
+MINIGRID_BLOCKS = {"env", "env_details", "networks", "run"}
 SCRIPTS = sorted(glob.glob(os.path.join(ROOT, "ppo_*.py")))
 MINIGRID_SCRIPTS = [s for s in SCRIPTS if "hetero" not in os.path.basename(s)]
 # Blocks shared by a family of scripts, beyond the ones every MiniGrid script has: chapter 4's
