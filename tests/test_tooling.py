@@ -295,3 +295,14 @@ def test_small_mazes_runs_both_variants_and_reads_the_return_at_a_frame(tmp_path
                                  for g, r in [(1000, float("nan")), (2000, 0.25), (3000, 0.5)]) + "\n")
     assert small_mazes.return_at(str(metrics), 2500) == 0.25
     assert small_mazes.return_at(str(metrics), 3000) == 0.5
+
+
+def test_random_agent_hetero_counts_games_and_wins(monkeypatch, capsys):
+    import random_agent_hetero as rah
+
+    row = rah.play(3, True, games=2, seed=1, max_steps=20)  # 20 steps never reach the goal
+    assert (row["games"], row["success_rate"], row["success_through_shortcut"]) == (2, 0.0, 0.0)
+    assert rah.totals(4, 1, 1, [300])["success_rate"] == 0.25
+    assert rah.totals(4, 1, 1, [300])["standard_error"] == pytest.approx((0.25 * 0.75 / 4) ** 0.5)
+    rah.main(["--games", "1", "--max-steps", "5"])
+    assert json.loads(capsys.readouterr().out.splitlines()[-1])["games"] == 1
