@@ -92,7 +92,7 @@ class Args:
     map_interval: int = 10
     """updates between two passes that add to the value-difference map"""
     capture_video: bool = False
-    """if toggled, game 0 of each agent is recorded with gymnasium's RecordVideo into runs/{run_name}/videos/{agent}"""
+    """if toggled, game 0 of each agent is recorded (RecordVideo) into runs/{run_name}/videos/{agent}"""
     save_images: bool = True
     """if toggled, the visitation, value-difference and advantage maps are also saved as PNG"""
 
@@ -124,7 +124,7 @@ class Args:
     tree_filter: Optional[bool] = None
     """True: non-reproducible skilled experiences do not update the non-skilled agent's counts"""
     curiosity_type: Optional[Literal["counts", "rnd"]] = None
-    """visitation counts over map cells, or RND; default rnd in Setups 1, 2 (state-only presets), else counts"""
+    """visitation counts over map cells, or RND; default rnd in Setups 1, 2 (state-only presets), counts"""
     curiosity_off_after_episodes: Optional[int] = None
     """beta = 0 for an agent after this many of its episodes (of N games, as every episode count here)"""
     beta: float = 1.0 / 3.0
@@ -176,7 +176,8 @@ def in_box(x, y, box, margin=0.0):
 
 def cell_of(x, y):
     """The (column, row) of a position in the 30 x 35 grid of 32 x 32-unit cells."""
-    return (min(max(int((x - MAP_X0) // CELL), 0), GRID[0] - 1), min(max(int((y - MAP_Y0) // CELL), 0), GRID[1] - 1))
+    column, row = int((x - MAP_X0) // CELL), int((y - MAP_Y0) // CELL)
+    return min(max(column, 0), GRID[0] - 1), min(max(row, 0), GRID[1] - 1)
 
 
 # The union action table over buttons [MOVE_FORWARD, TURN_RIGHT, TURN_LEFT, CROUCH or USE].
@@ -228,8 +229,9 @@ class MyWayHome(gym.Env):
         game.set_render_hud(False)
         game.set_window_visible(False)
         game.set_sound_enabled(False)
-        game.set_available_buttons([vizdoom.Button.MOVE_FORWARD, vizdoom.Button.TURN_RIGHT, vizdoom.Button.TURN_LEFT,
-                                    vizdoom.Button.USE if setup == 3 else vizdoom.Button.CROUCH])
+        B = vizdoom.Button
+        skill = B.USE if setup == 3 else B.CROUCH
+        game.set_available_buttons([B.MOVE_FORWARD, B.TURN_RIGHT, B.TURN_LEFT, skill])
         game.set_available_game_variables([vizdoom.GameVariable.POSITION_X, vizdoom.GameVariable.POSITION_Y])
         game.set_sectors_info_enabled(setup == 3 and skilled)
         game.set_living_reward(0.0)
@@ -269,7 +271,8 @@ class MyWayHome(gym.Env):
             frame, x, y, door = self._read()
         shortcut = in_box(x, y, self.box, margin=16.0)
         special = shortcut if self.setup != 3 else (door > door_before and door_before <= 0.0)
-        return frame, float(reward), terminated, False, {"x": x, "y": y, "shortcut": shortcut, "special": bool(special)}
+        info = {"x": x, "y": y, "shortcut": shortcut, "special": bool(special)}
+        return frame, float(reward), terminated, False, info
 
     def render(self):
         """The full 160x120 view (what the agent sees before the resize), as RGB."""
@@ -284,7 +287,8 @@ def make_env(wad, setup, skilled, max_steps, frame_skip, video_dir=None):
         env = MyWayHome(wad, setup, skilled, frame_skip, render_mode="rgb_array" if video_dir else None)
         if video_dir:
             agent = AGENTS[0 if skilled else 1]
-            env = gym.wrappers.RecordVideo(env, os.path.join(video_dir, agent), name_prefix=agent, disable_logger=True)
+            env = gym.wrappers.RecordVideo(env, os.path.join(video_dir, agent), name_prefix=agent,
+                                           disable_logger=True)
         env = gym.wrappers.TimeLimit(env, max_episode_steps=max_steps)
         return gym.wrappers.FrameStackObservation(env, 4)
     return thunk
@@ -293,8 +297,8 @@ def make_env(wad, setup, skilled, max_steps, frame_skip, video_dir=None):
 def make_agent_envs(args, wad, skilled, run_dir=None):
     """An agent's games; with --capture-video its game 0 is recorded into run_dir/videos/{agent}."""
     video_dir = os.path.join(run_dir, "videos") if args.capture_video and run_dir else None
-    fns = [make_env(wad, args.setup, skilled, args.max_episode_steps, args.frame_skip, video_dir if i == 0 else None)
-           for i in range(args.num_envs_per_agent)]
+    fns = [make_env(wad, args.setup, skilled, args.max_episode_steps, args.frame_skip,
+                    video_dir if i == 0 else None) for i in range(args.num_envs_per_agent)]
     return gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
 
 
@@ -536,7 +540,8 @@ class RNDCuriosity:
         self.norms[self.index(agent)].update(frames)
 
     def state_dict(self):
-        return {"models": [m.state_dict() for m in self.models], "optimizers": [o.state_dict() for o in self.optimizers],
+        return {"models": [m.state_dict() for m in self.models],
+                "optimizers": [o.state_dict() for o in self.optimizers],
                 "norms": [n.state_dict() for n in self.norms]}
 
     def load_state_dict(self, state):
@@ -587,7 +592,8 @@ def critic_values(critic, b, probs, agent_id, state0):
     T, N = obs.shape[:2]
     if critic.recurrent:
         states = {}
-        e, i, _ = critic(obs, torch.as_tensor(b["act"]), agent_id, torch.as_tensor(b["start"]), state0, states=states)
+        e, i, _ = critic(obs, torch.as_tensor(b["act"]), agent_id, torch.as_tensor(b["start"]), state0,
+                         states=states)
         if critic.kind == "independent":
             return e[..., 0], i[..., 0], states
         return state_values(e, probs), state_values(i, probs), states
@@ -627,7 +633,8 @@ def rollout_values(critic, actor, b, last_obs, last_start, agent_id):
     next_ext, next_int = torch.zeros(T, N), torch.zeros(T, N)
     next_ext[:-1], next_int[:-1] = v_ext[1:], v_int[1:]
     end_state = states[T - 1] if states else None
-    e, i = single_values(critic, actor, torch.as_tensor(last_obs), torch.as_tensor(last_start), agent_id, end_state)
+    e, i = single_values(critic, actor, torch.as_tensor(last_obs), torch.as_tensor(last_start), agent_id,
+                         end_state)
     next_ext[-1], next_int[-1] = e, i
     for (t, n), final in b["final_obs"].items():  # truncated: bootstrap from the real last obs
         state = None
@@ -691,11 +698,12 @@ def train(args):
     torch.manual_seed(args.seed)
     if args.torch_threads > 0:
         torch.set_num_threads(args.torch_threads)
-    torch.distributions.Distribution.set_default_validate_args(False)  # its argument checks run on every 3-state rollout forward
+    torch.distributions.Distribution.set_default_validate_args(False)  # checks cost on every rollout step
     if args.resume:
         run_dir = os.path.dirname(args.resume)
     else:
-        run_name = args.run_name or f"setup{args.setup}_{args.spawn}__{args.config}__{args.seed}__{int(time.time())}"
+        default = f"setup{args.setup}_{args.spawn}__{args.config}__{args.seed}__{int(time.time())}"
+        run_name = args.run_name or default
         run_dir = os.path.join("runs", run_name)
         os.makedirs(run_dir, exist_ok=True)
         with open(os.path.join(run_dir, "config.json"), "w") as f:
@@ -712,11 +720,15 @@ def train(args):
         critics = [Critic("independent", args.bf16, recurrent=args.setup == 3) for _ in AGENTS]
     else:
         critics = [Critic(args.critic, args.bf16)] * 2
-    critic_opts = [torch.optim.Adam(c.parameters(), lr=args.learning_rate, eps=args.adam_eps) for c in critics]
+    critic_opts = [torch.optim.Adam(c.parameters(), lr=args.learning_rate, eps=args.adam_eps)
+                   for c in critics]
     if critics[0] is critics[1]:
         critic_opts[1] = critic_opts[0]
-    counts = CountCuriosity(args.curiosity, args.tree_filter, N) if args.curiosity != "none" and args.curiosity_type == "counts" else None
-    rnd = RNDCuriosity(args.curiosity, args.rnd_features, args.learning_rate) if args.curiosity != "none" and args.curiosity_type == "rnd" else None
+    curious = args.curiosity != "none"
+    counts = (CountCuriosity(args.curiosity, args.tree_filter, N)
+              if curious and args.curiosity_type == "counts" else None)
+    rnd = (RNDCuriosity(args.curiosity, args.rnd_features, args.learning_rate)
+           if curious and args.curiosity_type == "rnd" else None)
     int_norm = [IntrinsicReturnNorm(N, args.gamma) for _ in AGENTS]
     trackers = [AgentTracker(games=N) for _ in AGENTS]  # an episode: an agent's N games (thesis)
     visits = [np.zeros(GRID, np.int64) for _ in AGENTS]
@@ -729,8 +741,8 @@ def train(args):
     if args.resume:
         ckpt = load_checkpoint(args.resume)
         global_step, update = ckpt["global_step"], ckpt["update"]
-        for module, state in zip(actors + critics + actor_opts + critic_opts,
-                                 ckpt["actors"] + ckpt["critics"] + ckpt["actor_optimizers"] + ckpt["critic_optimizers"]):
+        saved = ckpt["actors"] + ckpt["critics"] + ckpt["actor_optimizers"] + ckpt["critic_optimizers"]
+        for module, state in zip(actors + critics + actor_opts + critic_opts, saved):
             module.load_state_dict(state)
         if counts is not None:
             counts.views = ckpt["counts"]
@@ -770,13 +782,17 @@ def train(args):
     def checkpoint_state():
         """Everything a resumed run needs; the episodes in flight are not saved (they restart)."""
         return {"args": vars(args), "update": update, "global_step": global_step,
-                "actors": [a.state_dict() for a in actors], "actor_optimizers": [o.state_dict() for o in actor_opts],
-                "critics": [c.state_dict() for c in critics], "critic_optimizers": [o.state_dict() for o in critic_opts],
+                "actors": [a.state_dict() for a in actors],
+                "actor_optimizers": [o.state_dict() for o in actor_opts],
+                "critics": [c.state_dict() for c in critics],
+                "critic_optimizers": [o.state_dict() for o in critic_opts],
                 "counts": counts.views if counts is not None else None,
                 "rnd": rnd.state_dict() if rnd is not None else None,
-                "int_norm": [n.state_dict() for n in int_norm], "trackers": [t.state_dict() for t in trackers],
+                "int_norm": [n.state_dict() for n in int_norm],
+                "trackers": [t.state_dict() for t in trackers],
                 "maps": (visits, vdiff_sum, vdiff_n, adv_ext_sum, adv_int_sum, adv_n),
-                "rng": {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}}
+                "rng": {"python": random.getstate(), "numpy": np.random.get_state(),
+                        "torch": torch.get_rng_state()}}
 
     def done_training():
         eps = min(t.episodes for t in trackers)
@@ -793,7 +809,8 @@ def train(args):
                 "logp": np.zeros((T, N), np.float32), "probs": np.zeros((T, N, n_actions[k]), np.float32),
                 "r_ext": np.zeros((T, N), np.float32), "r_int": np.zeros((T, N), np.float32),
                 "term": np.zeros((T, N), np.float32), "end": np.zeros((T, N), np.float32),
-                "final_obs": {}, "cells": np.zeros((T, N, 2), np.int64), "frames": np.zeros((T, N, 1, 42, 42), np.float32),
+                "final_obs": {}, "cells": np.zeros((T, N, 2), np.int64),
+                "frames": np.zeros((T, N, 1, 42, 42), np.float32),
             })
             buf[k]["lstm0"] = lstm_state[k]
 
@@ -807,7 +824,8 @@ def train(args):
                     logits = actors[k](torch.as_tensor(obs[k]))
                     dist = torch.distributions.Categorical(logits=logits)
                     action = dist.sample()
-                b["act"][t], b["logp"][t], b["probs"][t] = action.numpy(), dist.log_prob(action).numpy(), dist.probs.numpy()
+                b["act"][t], b["logp"][t] = action.numpy(), dist.log_prob(action).numpy()
+                b["probs"][t] = dist.probs.numpy()
                 next_obs, reward, term, trunc, infos = envs[k].step(action.numpy())
                 done = term | trunc
                 for i in range(N):
@@ -819,7 +837,8 @@ def train(args):
                     b["cells"][t, i] = after
                     if counts is not None:
                         key = count_key(before, int(action[i]), after, args.curiosity_input == "state-action")
-                        b["r_int"][t, i] = counts.step(k, i, key, special=special and k == 0, done=bool(done[i]))
+                        b["r_int"][t, i] = counts.step(k, i, key, special=special and k == 0,
+                                                       done=bool(done[i]))
                     ep_len[k][i] += 1
                     if done[i]:
                         trackers[k].add(bool(term[i]), bool(ep_shortcut[k][i]), int(ep_len[k][i]))
@@ -829,7 +848,8 @@ def train(args):
                         pos[k][i] = (infos["x"][i], infos["y"][i])  # the new episode's start
                     else:
                         pos[k][i] = (x, y)
-                real_next = np.array([infos["final_obs"][i] if done[i] else next_obs[i] for i in range(N)], np.float32)
+                real_next = np.array([infos["final_obs"][i] if done[i] else next_obs[i] for i in range(N)],
+                                     np.float32)
                 b["frames"][t] = real_next[:, -1:]
                 b["r_ext"][t], b["term"][t], b["end"][t] = reward, term, done
                 starts[k] = done
@@ -846,14 +866,15 @@ def train(args):
                 rnd.observe(k, b["frames"].reshape(T * N, 1, 42, 42))
                 b["r_int"] = rnd.bonus(k, b["frames"].reshape(T * N, 1, 42, 42)).reshape(T, N)
             raw = b["r_int"].copy()
-            b["r_int"] = int_norm[k](b["r_int"]).astype(np.float32) if args.curiosity != "none" else b["r_int"] * 0
+            b["r_int"] = int_norm[k](b["r_int"]).astype(np.float32) if curious else b["r_int"] * 0
             beta = args.beta
             if args.curiosity == "none" or (args.curiosity_off_after_episodes is not None
                                             and trackers[k].episodes >= args.curiosity_off_after_episodes):
                 beta = 0.0
             b["beta"] = beta
             with torch.no_grad():
-                v_ext, v_int, next_ext, next_int, new_state = rollout_values(critics[k], actors[k], b, obs[k], starts[k], k)
+                v_ext, v_int, next_ext, next_int, new_state = rollout_values(critics[k], actors[k], b, obs[k],
+                                                                             starts[k], k)
             lstm_state[k] = new_state
             a_ext = gae(b["r_ext"], v_ext, next_ext, b["term"], b["end"], args.gamma, args.gae_lambda)
             a_int = gae(b["r_int"], v_int, next_int, b["term"], b["end"], args.gamma, args.gae_lambda)
@@ -874,8 +895,9 @@ def train(args):
             if update % args.map_interval == 0 or update == 1:
                 for k in range(2):
                     o = torch.as_tensor(buf[k]["obs"]).reshape((T * N, 4, 42, 42))
-                    v = [critic_values(critics[j], buf[k], torch.softmax(actors[j](o), -1).reshape(T, N, -1), j,
-                                       buf[k]["lstm0"])[0].numpy() for j in range(2)]
+                    probs = [torch.softmax(actors[j](o), -1).reshape(T, N, -1) for j in range(2)]
+                    v = [critic_values(critics[j], buf[k], probs[j], j, buf[k]["lstm0"])[0].numpy()
+                         for j in range(2)]
                     diff = v[0] - v[1]
                     for t in range(T):
                         for i in range(N):
@@ -887,7 +909,8 @@ def train(args):
         for k in range(2):
             logs.update(ppo_update(actors[k], actor_opts[k], critics[k], critic_opts[k], buf[k], args, k))
         if rnd is not None:  # RND learns once per iteration (centralized: both agents' frames in one step)
-            losses = rnd.update([buf[k]["frames"].reshape(T * N, 1, 42, 42) for k in range(2)], args.max_grad_norm)
+            frames = [buf[k]["frames"].reshape(T * N, 1, 42, 42) for k in range(2)]
+            losses = rnd.update(frames, args.max_grad_norm)
             names = [f"{AGENTS[k]}/rnd_loss" for k in range(2)] if len(losses) == 2 else ["charts/rnd_loss"]
             logs.update(zip(names, losses))
 
@@ -895,7 +918,8 @@ def train(args):
         sps = (global_step - start_step) * 2 / max(time.time() - start_time, 1e-9)
         for k in range(2):
             tr = trackers[k]
-            logs.update({f"{AGENTS[k]}/success_rate": tr.success_rate(), f"{AGENTS[k]}/steps_to_goal": tr.steps_to_goal(),
+            logs.update({f"{AGENTS[k]}/success_rate": tr.success_rate(),
+                         f"{AGENTS[k]}/steps_to_goal": tr.steps_to_goal(),
                          f"{AGENTS[k]}/episodes": tr.episodes, f"{AGENTS[k]}/games": tr.games,
                          f"{AGENTS[k]}/game_success_rate": tr.game_success_rate()})
         logs["skilled/success_rate_opt"] = trackers[0].opt_rate()
@@ -919,21 +943,26 @@ def train(args):
         for k in range(2):
             n = np.maximum(adv_n[k], 1)
             # +1 where the extrinsic advantage dominates, -1 where beta * the intrinsic one does
-            maps[f"advantage_dominance_{AGENTS[k]}"] = np.where(adv_n[k] > 0, np.sign(adv_ext_sum[k] / n - adv_int_sum[k] / n), np.nan)
+            dominance = np.sign(adv_ext_sum[k] / n - adv_int_sum[k] / n)
+            maps[f"advantage_dominance_{AGENTS[k]}"] = np.where(adv_n[k] > 0, dominance, np.nan)
     save_maps(run_dir, maps, args.save_images)
     summary = {
-        "run_dir": run_dir, "setup": args.setup, "spawn": args.spawn, "config": args.config, "seed": args.seed,
+        "run_dir": run_dir, "setup": args.setup, "spawn": args.spawn, "config": args.config,
+        "seed": args.seed,
         "critic": args.critic, "curiosity": args.curiosity, "curiosity_type": args.curiosity_type,
         "curiosity_input": args.curiosity_input, "tree_filter": args.tree_filter,
-        "global_step": global_step, "agent_steps_total": 2 * global_step, "updates": update, "interrupted": stopped,
-        "wall_time_s": time.time() - start_time, "wall_time_rollout_s": time_rollout, "wall_time_learn_s": time_learn,
+        "global_step": global_step, "agent_steps_total": 2 * global_step, "updates": update,
+        "interrupted": stopped, "wall_time_s": time.time() - start_time, "wall_time_rollout_s": time_rollout,
+        "wall_time_learn_s": time_learn,
         "SPS": 2 * (global_step - start_step) / max(time.time() - start_time, 1e-9),
     }
     for k in range(2):
         tr = trackers[k]
         summary[AGENTS[k]] = {"episodes": tr.episodes, "games": tr.games, "success_rate": tr.success_rate(),
-                              "steps_to_goal": tr.steps_to_goal(), "episodes_to_90_success": tr.episodes_to_90}
-    summary["skilled"].update({"success_rate_opt": trackers[0].opt_rate(), "episodes_to_80_success_opt": trackers[0].episodes_to_80_opt})
+                              "steps_to_goal": tr.steps_to_goal(),
+                              "episodes_to_90_success": tr.episodes_to_90}
+    summary["skilled"].update({"success_rate_opt": trackers[0].opt_rate(),
+                               "episodes_to_80_success_opt": trackers[0].episodes_to_80_opt})
     with open(os.path.join(run_dir, "summary.json"), "w") as f:
         json.dump(summary, f, indent=2)
     run_logger.close(summary)
@@ -963,7 +992,8 @@ CORRIDORS = {
 # walls moved (y from, y to, for x in x0..x1), rooms added south of the bottom-left alcove (the
 # far spawn room last) and a side branch east of the first, the armour moved down the goal alcove.
 SETUP3_MOVES = [(-544, -528, 384, 576), (-384, -368, 384, 544), (-416, -544, 992, 1088)]
-SETUP3_ROOMS = [[(576, 736, -752, -592, "open"), (624, 688, -816, -752, "open"), (576, 736, -976, -816, "open")],
+SETUP3_ROOMS = [[(576, 736, -752, -592, "open"), (624, 688, -816, -752, "open"),
+                 (576, 736, -976, -816, "open")],
                 [(736, 800, -704, -640, "open"), (800, 864, -704, -560, "open")]]
 SETUP3_THINGS = {"22": (1040.0, -466.0, 180), "10": (656.0, -896.0, 90)}  # armour, spawn spot: x, y, angle
 
@@ -1008,7 +1038,8 @@ class UdmfMap:
         out = [f'namespace = "{self.namespace}";']
         for kind in self.KINDS:
             for i, block in enumerate(self.blocks[kind]):
-                out.append(f"{kind} // {i}\n{{\n" + "".join(f"{k} = {v};\n" for k, v in block.items()) + "}\n")
+                fields = "".join(f"{k} = {v};\n" for k, v in block.items())
+                out.append(f"{kind} // {i}\n{{\n{fields}}}\n")
         return "\n".join(out) + "\n"
 
     def xy(self, v):
@@ -1056,7 +1087,8 @@ def add_corridor(m, boxes, wall="STARTAN2"):
     a two-sided line between them, any other edge a new wall. Returns the boxes' sectors."""
     first = len(m.sectors)
     for x0, x1, y0, y1, kind in boxes:
-        sector = {**m.sectors[0], "heightceiling": str({"open": STAND_CEILING, "low": LOW_CEILING}.get(kind, 128))}
+        ceiling = {"open": STAND_CEILING, "low": LOW_CEILING}.get(kind, 128)
+        sector = {**m.sectors[0], "heightceiling": str(ceiling)}
         if kind == "block":  # floor at the ceiling: solid until lowered; tag 1 for the line that lowers it
             sector.update({"heightfloor": "128", "id": "1"})
         m.sectors.append(sector)
@@ -1121,7 +1153,8 @@ def patch_spawn(behavior, start, count, angle=None):
     if angle is not None:
         draw = bytes.fromhex("b00000" "0300000100" "39")  # push 0, 0.0; push 1.0; random
         assert behavior.count(draw) == 1
-        behavior = behavior.replace(draw, bytes.fromhex("a700") + b"\x03" + struct.pack("<i", round(angle * 65536)) + b"\0\0")
+        fixed = bytes.fromhex("a700") + b"\x03" + struct.pack("<i", round(angle * 65536)) + b"\0\0"
+        behavior = behavior.replace(draw, fixed)
     return behavior
 
 
@@ -1160,8 +1193,9 @@ def build_map(path, setup, spawn, extra_spot=None):
     if extra_spot is not None:
         x, y, start = extra_spot
         count, angle = 1, None
-        m.blocks["thing"].append({"id": str(start), "x": f"{x:.3f}", "y": f"{y:.3f}", "angle": "0", "type": "9001",
-                                  **{k: "true" for k in ("skill1", "skill2", "skill3", "skill4", "skill5", "single")}})
+        flags = {k: "true" for k in ("skill1", "skill2", "skill3", "skill4", "skill5", "single")}
+        m.blocks["thing"].append({"id": str(start), "x": f"{x:.3f}", "y": f"{y:.3f}", "angle": "0",
+                                  "type": "9001", **flags})
     # no ZNODES: they would not match the new geometry (the engine then hangs); it rebuilds them
     write_wad(path, [("MAP01", b""), ("TEXTMAP", m.text().encode()),
                      ("BEHAVIOR", patch_spawn(lumps["BEHAVIOR"], start, count, angle)),
@@ -1183,8 +1217,8 @@ class ConfigError(Exception):
     """Bad input, reported in one line before any heavy work starts."""
 
 
-RESUME_MUST_MATCH = ("setup", "spawn", "critic", "curiosity", "curiosity_type", "curiosity_input", "tree_filter",
-                     "num_envs_per_agent", "num_steps", "rnd_features")
+RESUME_MUST_MATCH = ("setup", "spawn", "critic", "curiosity", "curiosity_type", "curiosity_input",
+                     "tree_filter", "num_envs_per_agent", "num_steps", "rnd_features")
 
 
 def resolve_args(args):
@@ -1202,14 +1236,15 @@ def resolve_args(args):
     if args.spawn is None:
         args.spawn = "very-sparse" if args.setup == 3 else "dense"
     if args.setup == 3 and args.spawn == "sparse":
-        raise ConfigError("--setup 3 (the thesis's extended map) has --spawn very-sparse (the thesis's) or dense")
+        raise ConfigError("--setup 3 (the thesis's extended map) has --spawn very-sparse (the thesis's) "
+                          "or dense")
     if args.max_episode_steps is None:
         args.max_episode_steps = 2600 if args.setup == 3 else 2100
     if args.num_envs_per_agent is None:
         args.num_envs_per_agent = 3 if args.setup == 3 else 1
     for name in ("num_envs_per_agent", "num_steps", "update_epochs", "max_episode_steps", "frame_skip",
-                 "total_episodes", "learning_rate", "adam_eps", "progress_interval", "checkpoint_interval", "rnd_features",
-                 "map_interval"):
+                 "total_episodes", "learning_rate", "adam_eps", "progress_interval", "checkpoint_interval",
+                 "rnd_features", "map_interval"):
         if getattr(args, name) <= 0:
             raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     for name in ("beta", "ent_coef", "clip_coef", "max_grad_norm", "obs_norm_init_steps", "torch_threads"):
@@ -1221,7 +1256,8 @@ def resolve_args(args):
     if args.total_timesteps is not None and args.total_timesteps <= 0:
         raise ConfigError(f"--total-timesteps must be positive, got {args.total_timesteps}")
     if args.curiosity_off_after_episodes is not None and args.curiosity_off_after_episodes < 0:
-        raise ConfigError(f"--curiosity-off-after-episodes must not be negative, got {args.curiosity_off_after_episodes}")
+        raise ConfigError("--curiosity-off-after-episodes must not be negative, "
+                          f"got {args.curiosity_off_after_episodes}")
     if args.tree_filter and not (args.curiosity == "centralized" and args.curiosity_type == "counts"):
         raise ConfigError("--tree-filter needs --curiosity centralized --curiosity-type counts "
                           "(the filter acts on the non-skilled agent's view of shared counts)")
@@ -1241,7 +1277,8 @@ def resolve_args(args):
         try:
             import moviepy  # noqa: F401  (RecordVideo needs it to write the files)
         except ImportError:
-            raise ConfigError("--capture-video needs the optional package moviepy: pip install moviepy") from None
+            raise ConfigError("--capture-video needs the optional package moviepy: "
+                              "pip install moviepy") from None
     if args.track:
         try:
             import wandb  # noqa: F401
@@ -1269,7 +1306,8 @@ class AgentTracker:
         """One finished game."""
         self.games += 1
         self.game_success.append(float(success))
-        self.pending.append((float(success), float(success and through_shortcut), length if success else None))
+        won_opt = float(success and through_shortcut)
+        self.pending.append((float(success), won_opt, length if success else None))
         if len(self.pending) < self.games_per_episode:
             return
         won, opt, lengths = zip(*self.pending)
@@ -1335,7 +1373,8 @@ def save_maps(run_dir, maps, save_images):
         return
     for name, grid in maps.items():
         fig, ax = plt.subplots(figsize=(6, 5))
-        im = ax.imshow(np.asarray(grid, dtype=np.float64).T, origin="lower", cmap="coolwarm" if "diff" in name else "viridis")
+        cmap = "coolwarm" if "diff" in name else "viridis"
+        im = ax.imshow(np.asarray(grid, dtype=np.float64).T, origin="lower", cmap=cmap)
         fig.colorbar(im, ax=ax)
         ax.set_title(name)
         ax.set_xlabel("x cell (32 units)")
@@ -1361,8 +1400,8 @@ class RunLogger:
         if args.track:
             import wandb
 
-            self.wandb = wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, config=vars(args),
-                                    name=os.path.basename(run_dir), dir=run_dir)
+            self.wandb = wandb.init(project=args.wandb_project_name, entity=args.wandb_entity,
+                                    config=vars(args), name=os.path.basename(run_dir), dir=run_dir)
         self.last_progress = 0.0
 
     def log(self, global_step, update, metrics):
@@ -1376,9 +1415,11 @@ class RunLogger:
         if not force and now - self.last_progress < self.args.progress_interval:
             return
         self.last_progress = now
-        eps = " | ".join(f"{AGENTS[k]} {tr.episodes} ep, success {tr.success_rate():.2f}" for k, tr in enumerate(trackers))
-        print(f"[{min(t.episodes for t in trackers)}/{self.args.total_episodes} episodes] step {global_step:,} "
-              f"| {sps:,.0f} agent steps/s | {eps}", flush=True)
+        eps = " | ".join(f"{AGENTS[k]} {tr.episodes} ep, success {tr.success_rate():.2f}"
+                         for k, tr in enumerate(trackers))
+        done = min(t.episodes for t in trackers)
+        print(f"[{done}/{self.args.total_episodes} episodes] step {global_step:,} | {sps:,.0f} agent steps/s"
+              f" | {eps}", flush=True)
 
     def close(self, summary=None):
         self.metrics.close()

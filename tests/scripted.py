@@ -157,7 +157,7 @@ class ScriptedDoom(Scripted):
 
     def _out(self):
         cx, cy = self.ep["cells"][self.t]
-        x, y = 160.0 + 32 * cx + 16, -704.0 + 32 * cy + 16  # ph.cell_of's origin
+        x, y = 160.0 + 32 * cx + 16, -976.0 + 32 * cy + 16  # ph.cell_of's origin (MAP_X0, MAP_Y0)
         return frames(10 * self.n_episode % 50 + self.t, self.tag), {
             "x": x, "y": y, "shortcut": self.t in self.ep["shortcut"], "special": self.t in self.ep["special"]}
 

@@ -77,7 +77,7 @@ def test_scripts_import_no_repo_module():
                 assert m.group(1).split(".")[0] not in local, f"{path}: {line.strip()}"
 
 
-@pytest.mark.parametrize("path", MINIGRID_SCRIPTS, ids=os.path.basename)
+@pytest.mark.parametrize("path", SCRIPTS, ids=os.path.basename)
 def test_no_line_over_110_characters(path):
     long = [i for i, line in enumerate(open(path), 1) if len(line.rstrip("\n")) > 110]
     assert not long, f"{os.path.basename(path)}: lines {long} are over 110 characters"
