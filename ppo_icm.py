@@ -55,6 +55,7 @@ class Args:
     im_learning_rate: float = 1e-4  # learning rate of the IM networks' own Adam
     im_max_grad_norm: float = 0.5  # gradient-norm clip of the IM networks
     im_epochs: int = 1  # IM gradient steps per rollout, each on the whole rollout as one batch
+    im_input_scale: bool = True  # IM input: codes / each channel's max; off: raw codes (thesis's code)
     forward_coef: float = 10.0  # weight of the forward model's L2 error in the embedding loss
     inverse_coef: float = 0.1  # weight of the inverse model's cross-entropy in the embedding loss
     int_reward_norm: bool = False  # divide r_int by the running std of the intrinsic return (Eq. 3.6)
@@ -362,9 +363,9 @@ class Dynamics(nn.Module):
     as RIDE) or 64-64 (lightweight: "this dual FC-64 architecture also applies to the embedding
     networks", Sec. 4.2.3; Table 4.4's 12,928 and 12,871 parameters), ReLU."""
 
-    def __init__(self, obs_shape, n_actions, im_network="default"):
+    def __init__(self, obs_shape, n_actions, im_network="default", scale_input=True):
         super().__init__()
-        self.phi = Embedding(obs_shape, im_network)
+        self.phi = Embedding(obs_shape, im_network, scale_input)
         k = self.phi.out_features
         self.n_actions = n_actions
         self.forward_model = self.mlp(k + n_actions, k, im_network)
@@ -483,8 +484,8 @@ def ppo_update(agent, optimizer, args, b, device):
 
 
 def train(args):
-    run_dir, ckpt = open_run(args, resume_keys=("network", "im_network", "episodic_scaling", "count_key",
-                                                "int_reward_norm"))
+    run_dir, ckpt = open_run(args, resume_keys=("network", "im_network", "im_input_scale", "episodic_scaling",
+                                                "count_key", "int_reward_norm"))
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
@@ -503,7 +504,7 @@ def train(args):
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps)
 
     # Intrinsic motivation: ICM's embedding and models, the episodic factor
-    dynamics = Dynamics(obs_shape, n_actions, args.im_network).to(device)
+    dynamics = Dynamics(obs_shape, n_actions, args.im_network, args.im_input_scale).to(device)
     im_optimizer = torch.optim.Adam(dynamics.parameters(), lr=args.im_learning_rate)
     return_norm = IntrinsicReturnNorm(N, args.gamma)  # Eq. 3.6, with --int-reward-norm
     episodic = EpisodicScale(N, args.episodic_scaling)

@@ -62,6 +62,7 @@ class Args:
     im_learning_rate: float = 1e-4  # learning rate of the IM networks' own Adam
     im_max_grad_norm: float = 0.5  # gradient-norm clip of the IM networks
     im_epochs: int = 1  # IM gradient steps per rollout, each on the whole rollout as one batch
+    im_input_scale: bool = True  # IM input: codes / each channel's max; off: raw codes (thesis's code)
     rnd_obs_norm: bool = True  # standardise RND's input by running mean/std, clipped to [-5, 5] (Eq. 3.7)
     obs_norm_init_steps: int = 128  # random steps per env that initialise those statistics (0: none)
     int_reward_norm: bool = True  # divide r_int by the running std of the intrinsic return (Eq. 3.6)
@@ -370,10 +371,11 @@ class RND(nn.Module):
     the same architecture (--im-network) trained to match it on visited states. With --rnd-obs-norm
     x' is s' standardised by running statistics and clipped to [-5, 5] (Eq. 3.7)."""
 
-    def __init__(self, obs_shape, im_network, obs_norm):
+    def __init__(self, obs_shape, im_network, obs_norm, scale_input=True):
         super().__init__()
-        self.target = Embedding(obs_shape, im_network, scale_input=not obs_norm)
-        self.predictor = Embedding(obs_shape, im_network, scale_input=not obs_norm)
+        scale = scale_input and not obs_norm  # Eq. 3.7 standardises the input itself
+        self.target = Embedding(obs_shape, im_network, scale_input=scale)
+        self.predictor = Embedding(obs_shape, im_network, scale_input=scale)
         for p in self.target.parameters():
             p.requires_grad_(False)
         self.obs_norm, self.obs_rms = obs_norm, RunningMeanStd(obs_shape)
@@ -528,8 +530,9 @@ def ppo_update(agent, optimizer, args, b, device):
 
 
 def train(args):
-    run_dir, ckpt = open_run(args, resume_keys=("network", "im_network", "beta_schedule", "episodic_scaling",
-                                                "count_key", "int_reward_norm", "rnd_obs_norm"))
+    run_dir, ckpt = open_run(args, resume_keys=("network", "im_network", "im_input_scale", "beta_schedule",
+                                                "episodic_scaling", "count_key", "int_reward_norm",
+                                                "rnd_obs_norm"))
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
@@ -550,7 +553,7 @@ def train(args):
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps)
 
     # Intrinsic motivation: RND, its episodic factor, and beta
-    rnd = RND(obs_shape, args.im_network, args.rnd_obs_norm).to(device)
+    rnd = RND(obs_shape, args.im_network, args.rnd_obs_norm, args.im_input_scale).to(device)
     rnd_optimizer = torch.optim.Adam(rnd.predictor.parameters(), lr=args.im_learning_rate)
     return_norm = IntrinsicReturnNorm(N, args.gamma)  # Eq. 3.6, with --int-reward-norm
     episodic = EpisodicScale(N, args.episodic_scaling)

@@ -243,6 +243,29 @@ def test_embedding_scales_the_view_to_unit_range_and_rnd_standardises_instead():
     assert prnd.RND(OBS_SHAPE, "default", obs_norm=False).target.scale.tolist() == [10.0, 5.0, 2.0]
 
 
+@pytest.mark.parametrize("module, flags", [
+    (prnd, ["--no-rnd-obs-norm", "--no-int-reward-norm"]), (pride, ["--no-int-reward-norm"]), (picm, []),
+], ids=["rnd", "ride", "icm"])
+def test_no_im_input_scale_feeds_the_raw_codes_as_the_thesis_code(module, flags, tmp_path, monkeypatch):
+    """The ch. 4 grids' setting: the IM networks see the raw 7x7x3 codes (0..10), not codes / max."""
+    monkeypatch.chdir(tmp_path)
+    built = []
+    real = module.Embedding.__init__
+
+    def init(self, *a, **k):
+        real(self, *a, **k)
+        built.append(self.scale.tolist())
+
+    monkeypatch.setattr(module.Embedding, "__init__", init)
+    argv = ["--env", "MiniGrid-Empty-5x5-v0", "--num-envs", "2", "--num-steps", "16", "--total-timesteps", "32",
+            "--num-minibatches", "2", "--run-name", "s", "--progress-interval", "1000"] + flags
+    module.main(argv + ["--no-im-input-scale"])
+    assert built and all(scale == [1.0, 1.0, 1.0] for scale in built)
+    built.clear()
+    module.main(argv + ["--run-name", "t"])
+    assert built and all(scale == [10.0, 5.0, 2.0] for scale in built)  # the default: codes / each channel's max
+
+
 @pytest.mark.parametrize("module", [pride, picm])
 def test_ride_and_icm_can_normalise_the_bonus_by_the_intrinsic_return(module):
     assert module.Args().int_reward_norm == (module is pride)  # on for RIDE (its docstring says why)

@@ -280,6 +280,8 @@ def test_chapter_4_grids_use_raw_bonuses(name):
             assert "--no-int-reward-norm" in run.flags
         assert "--int-reward-norm" not in run.flags
         assert _flag_values(run.flags)["--vf-coef"] == "0.5"  # c1 of Eq. 2.22 (the scripts' default is 0.25)
+        if run.script in ("ppo_rnd.py", "ppo_ride.py", "ppo_icm.py"):  # the raw 7x7x3 codes, as the thesis's code
+            assert "--no-im-input-scale" in run.flags
 
 
 def test_small_mazes_runs_both_variants_and_reads_the_return_at_a_frame(tmp_path, capsys, monkeypatch):
