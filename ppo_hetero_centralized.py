@@ -65,98 +65,56 @@ AGENTS = ("skilled", "non_skilled")
 
 @dataclass
 class Args:
-    exp_name: str = os.path.basename(__file__)[: -len(".py")]
-    """the name of this experiment (part of the run name)"""
-    run_name: Optional[str] = None
-    """the run folder's name under runs/; default setup{S}_{spawn}__{config}__{seed}__{unix time}"""
-    seed: int = 1
-    """seed of python, numpy, torch and the games (env i of agent k: seed + 10000 * (k * n + i))"""
-    torch_threads: int = 2
-    """torch threads (0 = torch's default)"""
-    bf16: bool = False
-    """if toggled, the actors' and critics' conv trunks run in bfloat16 autocast (faster on CPUs with AMX)"""
-    track: bool = False
-    """if toggled, the run is tracked with Weights and Biases (works with WANDB_MODE=offline)"""
-    wandb_project_name: str = "im-sample-efficiency"
-    """the wandb project name"""
-    wandb_entity: Optional[str] = None
-    """the entity (team) of the wandb project"""
-    resume: Optional[str] = None
-    """path of a checkpoint to continue from (the run goes on in that checkpoint's folder)"""
-    save_model: bool = False
-    """if toggled, a checkpoint is written every --checkpoint-interval updates and at the end"""
-    checkpoint_interval: int = 100
-    """updates between two checkpoints (with --save-model)"""
-    progress_interval: float = 10.0
-    """seconds between two progress lines"""
-    map_interval: int = 10
-    """updates between two passes that add to the value-difference map"""
-    capture_video: bool = False
-    """if toggled, game 0 of each agent is recorded (RecordVideo) into runs/{run_name}/videos/{agent}"""
-    save_images: bool = True
-    """if toggled, the visitation, value-difference and advantage maps are also saved as PNG"""
+    # Algorithm (Table 3.2's presets, curiosity, beta)
+    config: Literal[tuple(PRESETS)] = "CC_CC_sh_action_filter"  # Table 3.2's preset; the flags below override
+    critic: Optional[Literal["independent", "centralized", "uvfa"]] = None  # V each, Q (Eq. 3.3), UVFA (3.5)
+    curiosity: Optional[Literal["none", "independent", "centralized"]] = None  # none, one per agent, shared
+    curiosity_input: Optional[Literal["state", "state-action"]] = None  # key: cell after, or (cell before, a)
+    tree_filter: Optional[bool] = None  # skilled steps the non-skilled agent cannot reproduce skip its counts
+    curiosity_type: Optional[Literal["counts", "rnd"]] = None  # default rnd (Setups 1, 2, state), counts
+    curiosity_off_after_episodes: Optional[int] = None  # beta = 0 for an agent after its this many episodes
+    beta: float = 1.0 / 3.0  # weight of the intrinsic advantage (Eq. 3.2)
+    rnd_features: int = 512  # RND output size
+    obs_norm_init_steps: int = 50  # random steps per env that initialise the RND input statistics
+
+    # PPO
+    total_episodes: int = 6000  # stop when both agents have this many episodes (one: an agent's N games)
+    total_timesteps: Optional[int] = None  # or when both agents have taken this many steps (each)
+    num_steps: int = 50  # rollout length per env
+    learning_rate: float = 1e-4  # Adam learning rate of actors, critics and RND predictors
+    adam_eps: float = 1e-8  # Adam's epsilon (torch's default, as the thesis's code)
+    update_epochs: int = 4  # PPO epochs per rollout (one minibatch, as the thesis)
+    norm_adv: bool = False  # normalise advantages per agent batch (neither the thesis nor its code does)
+    clip_coef: float = 0.2  # the surrogate clipping coefficient
+    ent_coef: float = 0.01  # coefficient of the entropy bonus
+    max_grad_norm: float = 1.0  # gradient-norm clipping of every network
+    gamma: float = 0.99  # discount of both streams
+    gae_lambda: float = 0.95  # GAE lambda of both streams
 
     # Environment
-    setup: Literal[1, 2, 3] = 3
-    """1, 2: a low corridor that only crouching passes (two placements); 3: the thesis's extended map, a
-    door that USE opens from one side only"""
-    spawn: Optional[Literal["dense", "sparse", "very-sparse"]] = None
-    """start: dense = one of 17 spots, sparse = the start room, very-sparse = the far alcove (Setup 3: the
-    far room, facing north, the thesis's); default very-sparse in Setup 3, dense in Setups 1, 2"""
-    max_episode_steps: Optional[int] = None
-    """agent steps before an episode is truncated; default 2100 (Setups 1, 2) or 2600 (Setup 3)"""
-    num_envs_per_agent: Optional[int] = None
-    """games each agent plays at once; default 3 for Setup 3, 1 for Setups 1 and 2 (thesis)"""
-    frame_skip: int = 4
-    """action repeat"""
-    map_dir: Optional[str] = None
-    """where the modified WADs are built; default ~/.cache/ppo_hetero_centralized"""
+    setup: Literal[1, 2, 3] = 3  # 1, 2: a low corridor to crouch through; 3: the extended map, a one-way door
+    spawn: Optional[Literal["dense", "sparse", "very-sparse"]] = None  # default very-sparse (3), dense (1, 2)
+    max_episode_steps: Optional[int] = None  # truncation; default 2100 (Setups 1, 2), 2600 (Setup 3)
+    num_envs_per_agent: Optional[int] = None  # games per agent at once; default 3 (Setup 3), 1 (Setups 1, 2)
+    frame_skip: int = 4  # action repeat
+    map_dir: Optional[str] = None  # where the WADs are built; default ~/.cache/ppo_hetero_centralized
 
-    # Algorithm
-    config: Literal[tuple(PRESETS)] = "CC_CC_sh_action_filter"
-    """a preset of Table 3.2; the four flags below override it"""
-    critic: Optional[Literal["independent", "centralized", "uvfa"]] = None
-    """independent V critics, one centralized Q critic (Eq. 3.3, 3.4), or the UVFA/LSTM one (Eq. 3.5)"""
-    curiosity: Optional[Literal["none", "independent", "centralized"]] = None
-    """no intrinsic reward, one module per agent, or one shared module"""
-    curiosity_input: Optional[Literal["state", "state-action"]] = None
-    """counts key: the cell after the step, or (cell before the step, action)"""
-    tree_filter: Optional[bool] = None
-    """True: non-reproducible skilled experiences do not update the non-skilled agent's counts"""
-    curiosity_type: Optional[Literal["counts", "rnd"]] = None
-    """visitation counts over map cells, or RND; default rnd in Setups 1, 2 (state-only presets), counts"""
-    curiosity_off_after_episodes: Optional[int] = None
-    """beta = 0 for an agent after this many of its episodes (of N games, as every episode count here)"""
-    beta: float = 1.0 / 3.0
-    """weight of the intrinsic advantage (Eq. 3.2)"""
-    total_episodes: int = 6000
-    """training stops when both agents have finished this many episodes (one: an agent's N games, thesis)"""
-    total_timesteps: Optional[int] = None
-    """or when both agents have taken this many steps (each)"""
-    num_steps: int = 50
-    """rollout length per env"""
-    learning_rate: float = 1e-4
-    """Adam learning rate of actors, critics and RND predictors"""
-    adam_eps: float = 1e-8
-    """Adam's epsilon (torch's default, as the thesis's code); the actors' gradients here are ~1e-5"""
-    update_epochs: int = 4
-    """PPO epochs per rollout"""
-    norm_adv: bool = False
-    """if toggled, advantages are normalised per agent batch (neither the thesis nor its code does)"""
-    clip_coef: float = 0.2
-    """the surrogate clipping coefficient"""
-    ent_coef: float = 0.01
-    """coefficient of the entropy bonus"""
-    max_grad_norm: float = 1.0
-    """gradient-norm clipping of every network"""
-    gamma: float = 0.99
-    """discount of both streams"""
-    gae_lambda: float = 0.95
-    """GAE lambda of both streams"""
-    rnd_features: int = 512
-    """RND output size"""
-    obs_norm_init_steps: int = 50
-    """random steps per env that initialise the RND input statistics"""
+    # Run management
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]  # the experiment's name (part of the run name)
+    run_name: Optional[str] = None  # folder under runs/; default setup{S}_{spawn}__{config}__{seed}__{time}
+    seed: int = 1  # seed of python, numpy, torch and the games (game i of agent k: seed + 10000 (kn + i))
+    torch_threads: int = 2  # torch threads (0 = torch's default)
+    bf16: bool = False  # conv trunks in bfloat16 autocast (faster on CPUs with AMX)
+    track: bool = False  # if toggled, the run is tracked with wandb (works with WANDB_MODE=offline)
+    wandb_project_name: str = "im-sample-efficiency"  # the wandb project name
+    wandb_entity: Optional[str] = None  # the entity (team) of the wandb project
+    resume: Optional[str] = None  # a checkpoint to continue from (the run goes on in its folder)
+    save_model: bool = False  # if toggled, checkpoints every --checkpoint-interval updates and at the end
+    checkpoint_interval: int = 100  # updates between two checkpoints (with --save-model)
+    progress_interval: float = 10.0  # seconds between two progress lines
+    map_interval: int = 10  # updates between two passes that add to the value-difference map
+    capture_video: bool = False  # if toggled, each agent's game 0 is recorded into runs/{run_name}/videos/
+    save_images: bool = True  # also save the visitation, value-difference and advantage maps as PNG
 
 
 # Environment ---------------------------------------------------------------------------------------
