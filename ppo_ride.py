@@ -53,6 +53,7 @@ class Args:
     beta_schedule: Literal["static", "parametric", "adaptive", "ngu"] = "static"  # Sec. 4.2.1
     beta_decay_smoothness: float = 0.5  # B of Eq. 4.7
     adaptive_window: int = 0  # rollouts in the adaptive average (0: all, 'ad'; 1000: 'ad1000')
+    adaptive_raw_bonus: bool = False  # Eq. 4.8's G before the episodic factor (the thesis's 2023 runs; docs)
     episodic_scaling: Literal["none", "ep", "first"] = "ep"  # ep: / sqrt(N_ep(s')), first: N_ep(s') == 1
     count_key: Literal["view", "grid"] = "view"  # counts keyed on the 7x7x3 view (thesis) or the full grid
     divide_by_one_plus_beta: bool = False  # r = (r_ext + beta r_int) / (1 + beta), as the thesis's code
@@ -656,7 +657,8 @@ def train(args):
         r_int_buf = r_int_buf.astype(np.float32)
 
         # Intrinsic coefficient beta and combined reward ---------------------------------------
-        beta = rollout_beta(args, adaptive, env_betas, r_int_buf, step0)
+        G_source = r_raw if args.adaptive_raw_bonus else r_int_buf  # the bonus Eqs. 4.8, 4.9 average
+        beta = rollout_beta(args, adaptive, env_betas, G_source, step0)
         rewards = combine_rewards(r_ext_buf, r_int_buf, beta, args.divide_by_one_plus_beta)
 
         # Advantages ----------------------------------------------------------------------------
