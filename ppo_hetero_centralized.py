@@ -689,11 +689,7 @@ def train(args):
            if curious and args.curiosity_type == "rnd" else None)
     int_norm = [IntrinsicReturnNorm(N, args.gamma) for _ in AGENTS]
     trackers = [AgentTracker(games=N) for _ in AGENTS]  # an episode: an agent's N games (thesis)
-    visits = [np.zeros(GRID, np.int64) for _ in AGENTS]
-    vdiff_sum, vdiff_n = np.zeros(GRID), np.zeros(GRID)
-    adv_ext_sum = [np.zeros(GRID) for _ in AGENTS]
-    adv_int_sum = [np.zeros(GRID) for _ in AGENTS]
-    adv_n = [np.zeros(GRID) for _ in AGENTS]
+    maps = FigureMaps()  # visits, value differences (Fig. 3.1b), advantage dominance (Fig. 3.17)
 
     global_step = update = 0
     if args.resume:
@@ -710,7 +706,7 @@ def train(args):
             norm.load_state_dict(state)
         for tracker, state in zip(trackers, ckpt["trackers"]):
             tracker.load_state_dict(state)
-        visits, vdiff_sum, vdiff_n, adv_ext_sum, adv_int_sum, adv_n = ckpt["maps"]
+        maps.load_state_dict(ckpt["maps"])
         random.setstate(ckpt["rng"]["python"])
         np.random.set_state(ckpt["rng"]["numpy"])
         torch.set_rng_state(ckpt["rng"]["torch"])
@@ -748,7 +744,7 @@ def train(args):
                 "rnd": rnd.state_dict() if rnd is not None else None,
                 "int_norm": [n.state_dict() for n in int_norm],
                 "trackers": [t.state_dict() for t in trackers],
-                "maps": (visits, vdiff_sum, vdiff_n, adv_ext_sum, adv_int_sum, adv_n),
+                "maps": maps.state_dict(),
                 "rng": {"python": random.getstate(), "numpy": np.random.get_state(),
                         "torch": torch.get_rng_state()}}
 
@@ -791,7 +787,7 @@ def train(args):
                     special = bool(env_info(infos, "special", i))
                     ep_shortcut[k][i] |= bool(env_info(infos, "shortcut", i))
                     before, after = cell_of(*pos[k][i]), cell_of(x, y)
-                    visits[k][after] += 1
+                    maps.visits[k][after] += 1
                     b["cells"][t, i] = after
                     if counts is not None:
                         key = count_key(before, int(action[i]), after, args.curiosity_input == "state-action")
@@ -838,12 +834,7 @@ def train(args):
             a_int = gae(b["r_int"], v_int, next_int, b["term"], b["end"], args.gamma, args.gae_lambda)
             b["adv"] = a_ext + beta * a_int
             b["ret_ext"], b["ret_int"] = a_ext + v_ext, a_int + v_int
-            for t in range(T):
-                for i in range(N):
-                    c = tuple(b["cells"][t, i])
-                    adv_ext_sum[k][c] += abs(a_ext[t, i])
-                    adv_int_sum[k][c] += beta * abs(a_int[t, i])
-                    adv_n[k][c] += 1
+            maps.add_advantages(k, b["cells"], a_ext, beta * a_int)
             logs[f"{AGENTS[k]}/intrinsic_reward_raw"] = float(raw.mean())
             logs[f"{AGENTS[k]}/intrinsic_reward"] = float(b["r_int"].mean())
             logs[f"{AGENTS[k]}/beta"] = beta
@@ -856,12 +847,7 @@ def train(args):
                     probs = [torch.softmax(actors[j](o), -1).reshape(T, N, -1) for j in range(2)]
                     v = [critic_values(critics[j], buf[k], probs[j], j, buf[k]["lstm0"])[0].numpy()
                          for j in range(2)]
-                    diff = v[0] - v[1]
-                    for t in range(T):
-                        for i in range(N):
-                            c = tuple(buf[k]["cells"][t, i])
-                            vdiff_sum[c] += diff[t, i]
-                            vdiff_n[c] += 1
+                    maps.add_value_difference(buf[k]["cells"], v[0] - v[1])
 
         # PPO: each actor on its own data; the critic one step per agent's batch -----------------
         for k in range(2):
@@ -874,16 +860,7 @@ def train(args):
 
         time_learn += time.perf_counter() - tick
         sps = (global_step - start_step) * 2 / max(time.time() - start_time, 1e-9)
-        for k in range(2):
-            tr = trackers[k]
-            logs.update({f"{AGENTS[k]}/success_rate": tr.success_rate(),
-                         f"{AGENTS[k]}/steps_to_goal": tr.steps_to_goal(),
-                         f"{AGENTS[k]}/episodes": tr.episodes, f"{AGENTS[k]}/games": tr.games,
-                         f"{AGENTS[k]}/game_success_rate": tr.game_success_rate()})
-        logs["skilled/success_rate_opt"] = trackers[0].opt_rate()
-        rates = [tr.success_rate() for tr in trackers if tr.success]
-        logs["charts/episodic_return"] = float(np.mean(rates)) if rates else float("nan")  # mean success
-        logs["charts/SPS"] = sps
+        logs.update(tracker_metrics(trackers), **{"charts/SPS": sps})
         run_logger.log(global_step, update, logs)
         run_logger.progress(global_step, sps, trackers)
         if args.save_model and update % args.checkpoint_interval == 0:
@@ -895,15 +872,7 @@ def train(args):
         e.close()
     if args.save_model or stopped:
         save_checkpoint(run_dir, checkpoint_state())
-    with np.errstate(invalid="ignore", divide="ignore"):
-        maps = {"visits_skilled": visits[0], "visits_non_skilled": visits[1],
-                "value_diff": np.where(vdiff_n > 0, vdiff_sum / np.maximum(vdiff_n, 1), np.nan)}
-        for k in range(2):
-            n = np.maximum(adv_n[k], 1)
-            # +1 where the extrinsic advantage dominates, -1 where beta * the intrinsic one does
-            dominance = np.sign(adv_ext_sum[k] / n - adv_int_sum[k] / n)
-            maps[f"advantage_dominance_{AGENTS[k]}"] = np.where(adv_n[k] > 0, dominance, np.nan)
-    save_maps(run_dir, maps, args.save_images)
+    save_maps(run_dir, maps.arrays(), args.save_images)
     summary = {
         "run_dir": run_dir, "setup": args.setup, "spawn": args.spawn, "config": args.config,
         "seed": args.seed,
@@ -913,14 +882,8 @@ def train(args):
         "interrupted": stopped, "wall_time_s": time.time() - start_time, "wall_time_rollout_s": time_rollout,
         "wall_time_learn_s": time_learn,
         "SPS": 2 * (global_step - start_step) / max(time.time() - start_time, 1e-9),
+        **tracker_summary(trackers),
     }
-    for k in range(2):
-        tr = trackers[k]
-        summary[AGENTS[k]] = {"episodes": tr.episodes, "games": tr.games, "success_rate": tr.success_rate(),
-                              "steps_to_goal": tr.steps_to_goal(),
-                              "episodes_to_90_success": tr.episodes_to_90}
-    summary["skilled"].update({"success_rate_opt": trackers[0].opt_rate(),
-                               "episodes_to_80_success_opt": trackers[0].episodes_to_80_opt})
     with open(os.path.join(run_dir, "summary.json"), "w") as f:
         json.dump(summary, f, indent=2)
     run_logger.close(summary)
@@ -1298,6 +1261,76 @@ class AgentTracker:
     def steps_to_goal(self):
         lengths = [n for episode in self.steps for n in episode]
         return float(np.mean(lengths)) if lengths else float("nan")
+
+
+def tracker_metrics(trackers):
+    """The Table 3.3 metrics of both agents, logged every update."""
+    logs = {}
+    for k, tr in enumerate(trackers):
+        name = AGENTS[k]
+        logs.update({f"{name}/success_rate": tr.success_rate(), f"{name}/steps_to_goal": tr.steps_to_goal(),
+                     f"{name}/episodes": tr.episodes, f"{name}/games": tr.games,
+                     f"{name}/game_success_rate": tr.game_success_rate()})
+    logs["skilled/success_rate_opt"] = trackers[0].opt_rate()
+    rates = [tr.success_rate() for tr in trackers if tr.success]
+    logs["charts/episodic_return"] = float(np.mean(rates)) if rates else float("nan")  # mean success
+    return logs
+
+
+def tracker_summary(trackers):
+    out = {}
+    for k, tr in enumerate(trackers):
+        out[AGENTS[k]] = {"episodes": tr.episodes, "games": tr.games, "success_rate": tr.success_rate(),
+                          "steps_to_goal": tr.steps_to_goal(), "episodes_to_90_success": tr.episodes_to_90}
+    out["skilled"].update({"success_rate_opt": trackers[0].opt_rate(),
+                           "episodes_to_80_success_opt": trackers[0].episodes_to_80_opt})
+    return out
+
+
+class FigureMaps:
+    """Per map cell: each agent's visits; where the two agents' values differ (Fig. 3.1b), on the
+    states both critics see; which advantage, A_ext or beta A_int, is larger in size (Fig. 3.17)."""
+
+    def __init__(self):
+        self.visits = [np.zeros(GRID, np.int64) for _ in AGENTS]
+        self.vdiff_sum, self.vdiff_n = np.zeros(GRID), np.zeros(GRID)
+        self.adv_ext_sum = [np.zeros(GRID) for _ in AGENTS]
+        self.adv_int_sum = [np.zeros(GRID) for _ in AGENTS]
+        self.adv_n = [np.zeros(GRID) for _ in AGENTS]
+
+    def add_advantages(self, k, cells, a_ext, a_int):
+        """cells (T, N, 2); a_ext and a_int (the weighted one, beta A_int) (T, N)."""
+        for t in range(cells.shape[0]):
+            for i in range(cells.shape[1]):
+                c = tuple(cells[t, i])
+                self.adv_ext_sum[k][c] += abs(a_ext[t, i])
+                self.adv_int_sum[k][c] += abs(a_int[t, i])
+                self.adv_n[k][c] += 1
+
+    def add_value_difference(self, cells, diff):
+        for t in range(cells.shape[0]):
+            for i in range(cells.shape[1]):
+                c = tuple(cells[t, i])
+                self.vdiff_sum[c] += diff[t, i]
+                self.vdiff_n[c] += 1
+
+    def state_dict(self):
+        return (self.visits, self.vdiff_sum, self.vdiff_n, self.adv_ext_sum, self.adv_int_sum, self.adv_n)
+
+    def load_state_dict(self, state):
+        self.visits, self.vdiff_sum, self.vdiff_n, self.adv_ext_sum, self.adv_int_sum, self.adv_n = state
+
+    def arrays(self):
+        with np.errstate(invalid="ignore", divide="ignore"):
+            value_diff = np.where(self.vdiff_n > 0, self.vdiff_sum / np.maximum(self.vdiff_n, 1), np.nan)
+            out = {"visits_skilled": self.visits[0], "visits_non_skilled": self.visits[1],
+                   "value_diff": value_diff}
+            for k in range(2):
+                n = np.maximum(self.adv_n[k], 1)
+                # +1 where the extrinsic advantage dominates, -1 where beta * the intrinsic one does
+                dominance = np.sign(self.adv_ext_sum[k] / n - self.adv_int_sum[k] / n)
+                out[f"advantage_dominance_{AGENTS[k]}"] = np.where(self.adv_n[k] > 0, dominance, np.nan)
+        return out
 
 
 class StopFlag:
