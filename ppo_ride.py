@@ -61,7 +61,7 @@ class Args:
     im_learning_rate: float = 1e-4  # learning rate of the IM networks' own Adam
     im_max_grad_norm: float = 0.5  # gradient-norm clip of the IM networks
     im_epochs: int = 1  # IM gradient steps per rollout, each on the whole rollout as one batch
-    im_input_scale: bool = True  # IM input: codes / each channel's max; off: raw codes (thesis's code)
+    im_thesis_nets: bool = False  # IM nets as the thesis's code: raw codes in, orthogonal init (docs)
     forward_coef: float = 10.0  # weight of the forward model's L2 error in the embedding loss
     inverse_coef: float = 0.1  # weight of the inverse model's cross-entropy in the embedding loss
     int_reward_norm: bool = True  # divide r_int by the running std of the intrinsic return (Eq. 3.6)
@@ -254,7 +254,7 @@ class Embedding(nn.Module):
     state 2) and the networks keep PyTorch's default init, so phi stays small (why: docs/ride.md);
     RND standardises its input itself (Eq. 3.7) and passes scale_input=False then."""
 
-    def __init__(self, obs_shape, im_network="default", scale_input=True):
+    def __init__(self, obs_shape, im_network="default", scale_input=True, orthogonal=False):
         super().__init__()
         h, w, c = obs_shape
         top = [max(OBJECT_TO_IDX.values()), max(COLOR_TO_IDX.values()), max(STATE_TO_IDX.values())]
@@ -272,6 +272,10 @@ class Embedding(nn.Module):
             self.net = nn.Sequential(nn.Flatten(), nn.Linear(h * w * c, 64), nn.ReLU(),
                                      nn.Linear(64, 64), nn.ReLU())
             self.out_features = 64
+        if orthogonal:  # the thesis's code: orthogonal, gain sqrt(2), zero biases
+            for layer in self.net:
+                if isinstance(layer, (nn.Conv2d, nn.Linear)):
+                    layer_init(layer)
 
     def forward(self, obs):
         obs = obs / self.scale
@@ -372,20 +376,24 @@ class Dynamics(nn.Module):
     as RIDE) or 64-64 (lightweight: "this dual FC-64 architecture also applies to the embedding
     networks", Sec. 4.2.3; Table 4.4's 12,928 and 12,871 parameters), ReLU."""
 
-    def __init__(self, obs_shape, n_actions, im_network="default", scale_input=True):
+    def __init__(self, obs_shape, n_actions, im_network="default", thesis_nets=False):
         super().__init__()
-        self.phi = Embedding(obs_shape, im_network, scale_input)
+        self.phi = Embedding(obs_shape, im_network, scale_input=not thesis_nets, orthogonal=thesis_nets)
         k = self.phi.out_features
         self.n_actions = n_actions
-        self.forward_model = self.mlp(k + n_actions, k, im_network)
-        self.inverse_model = self.mlp(2 * k, n_actions, im_network)
+        self.forward_model = self.mlp(k + n_actions, k, im_network, thesis_nets)
+        self.inverse_model = self.mlp(2 * k, n_actions, im_network, thesis_nets)
 
     @staticmethod
-    def mlp(n_in, n_out, im_network):
-        if im_network == "default":
-            return nn.Sequential(nn.Linear(n_in, 256), nn.ReLU(), nn.Linear(256, n_out))
-        return nn.Sequential(nn.Linear(n_in, 64), nn.ReLU(), nn.Linear(64, 64), nn.ReLU(),
-                             nn.Linear(64, n_out))
+    def mlp(n_in, n_out, im_network, orthogonal=False):
+        widths = [n_in, 256, n_out] if im_network == "default" else [n_in, 64, 64, n_out]
+        layers = []
+        for i, (a, b) in enumerate(zip(widths, widths[1:])):
+            last = i == len(widths) - 2
+            layer = nn.Linear(a, b)
+            layers += [layer_init(layer, std=1.0 if last else np.sqrt(2)) if orthogonal else layer]
+            layers += [] if last else [nn.ReLU()]
+        return nn.Sequential(*layers)
 
     def predict(self, phi, actions):
         """The forward model's f(phi(s), a), the predicted phi(s')."""
@@ -556,7 +564,7 @@ def ppo_update(agent, optimizer, args, b, device):
 
 
 def train(args):
-    run_dir, ckpt = open_run(args, resume_keys=("network", "im_network", "im_input_scale", "beta_schedule",
+    run_dir, ckpt = open_run(args, resume_keys=("network", "im_network", "im_thesis_nets", "beta_schedule",
                                                 "episodic_scaling", "count_key", "int_reward_norm"))
     random.seed(args.seed)
     np.random.seed(args.seed)
@@ -578,7 +586,7 @@ def train(args):
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps)
 
     # Intrinsic motivation: RIDE's embedding and models, the episodic factor, and beta
-    dynamics = Dynamics(obs_shape, n_actions, args.im_network, args.im_input_scale).to(device)
+    dynamics = Dynamics(obs_shape, n_actions, args.im_network, args.im_thesis_nets).to(device)
     im_optimizer = torch.optim.Adam(dynamics.parameters(), lr=args.im_learning_rate)
     return_norm = IntrinsicReturnNorm(N, args.gamma)  # Eq. 3.6, with --int-reward-norm
     episodic = EpisodicScale(N, args.episodic_scaling)

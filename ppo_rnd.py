@@ -62,7 +62,7 @@ class Args:
     im_learning_rate: float = 1e-4  # learning rate of the IM networks' own Adam
     im_max_grad_norm: float = 0.5  # gradient-norm clip of the IM networks
     im_epochs: int = 1  # IM gradient steps per rollout, each on the whole rollout as one batch
-    im_input_scale: bool = True  # IM input: codes / each channel's max; off: raw codes (thesis's code)
+    im_thesis_nets: bool = False  # IM nets as the thesis's code: raw codes in, orthogonal init (docs)
     rnd_obs_norm: bool = True  # standardise RND's input by running mean/std, clipped to [-5, 5] (Eq. 3.7)
     obs_norm_init_steps: int = 128  # random steps per env that initialise those statistics (0: none)
     int_reward_norm: bool = True  # divide r_int by the running std of the intrinsic return (Eq. 3.6)
@@ -255,7 +255,7 @@ class Embedding(nn.Module):
     state 2) and the networks keep PyTorch's default init, so phi stays small (why: docs/ride.md);
     RND standardises its input itself (Eq. 3.7) and passes scale_input=False then."""
 
-    def __init__(self, obs_shape, im_network="default", scale_input=True):
+    def __init__(self, obs_shape, im_network="default", scale_input=True, orthogonal=False):
         super().__init__()
         h, w, c = obs_shape
         top = [max(OBJECT_TO_IDX.values()), max(COLOR_TO_IDX.values()), max(STATE_TO_IDX.values())]
@@ -273,6 +273,10 @@ class Embedding(nn.Module):
             self.net = nn.Sequential(nn.Flatten(), nn.Linear(h * w * c, 64), nn.ReLU(),
                                      nn.Linear(64, 64), nn.ReLU())
             self.out_features = 64
+        if orthogonal:  # the thesis's code: orthogonal, gain sqrt(2), zero biases
+            for layer in self.net:
+                if isinstance(layer, (nn.Conv2d, nn.Linear)):
+                    layer_init(layer)
 
     def forward(self, obs):
         obs = obs / self.scale
@@ -371,11 +375,11 @@ class RND(nn.Module):
     the same architecture (--im-network) trained to match it on visited states. With --rnd-obs-norm
     x' is s' standardised by running statistics and clipped to [-5, 5] (Eq. 3.7)."""
 
-    def __init__(self, obs_shape, im_network, obs_norm, scale_input=True):
+    def __init__(self, obs_shape, im_network, obs_norm, thesis_nets=False):
         super().__init__()
-        scale = scale_input and not obs_norm  # Eq. 3.7 standardises the input itself
-        self.target = Embedding(obs_shape, im_network, scale_input=scale)
-        self.predictor = Embedding(obs_shape, im_network, scale_input=scale)
+        scale = not (thesis_nets or obs_norm)  # Eq. 3.7 standardises the input itself
+        self.target = Embedding(obs_shape, im_network, scale_input=scale, orthogonal=thesis_nets)
+        self.predictor = Embedding(obs_shape, im_network, scale_input=scale, orthogonal=thesis_nets)
         for p in self.target.parameters():
             p.requires_grad_(False)
         self.obs_norm, self.obs_rms = obs_norm, RunningMeanStd(obs_shape)
@@ -530,7 +534,7 @@ def ppo_update(agent, optimizer, args, b, device):
 
 
 def train(args):
-    run_dir, ckpt = open_run(args, resume_keys=("network", "im_network", "im_input_scale", "beta_schedule",
+    run_dir, ckpt = open_run(args, resume_keys=("network", "im_network", "im_thesis_nets", "beta_schedule",
                                                 "episodic_scaling", "count_key", "int_reward_norm",
                                                 "rnd_obs_norm"))
     random.seed(args.seed)
@@ -553,7 +557,7 @@ def train(args):
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps)
 
     # Intrinsic motivation: RND, its episodic factor, and beta
-    rnd = RND(obs_shape, args.im_network, args.rnd_obs_norm, args.im_input_scale).to(device)
+    rnd = RND(obs_shape, args.im_network, args.rnd_obs_norm, args.im_thesis_nets).to(device)
     rnd_optimizer = torch.optim.Adam(rnd.predictor.parameters(), lr=args.im_learning_rate)
     return_norm = IntrinsicReturnNorm(N, args.gamma)  # Eq. 3.6, with --int-reward-norm
     episodic = EpisodicScale(N, args.episodic_scaling)

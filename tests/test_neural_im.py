@@ -246,24 +246,50 @@ def test_embedding_scales_the_view_to_unit_range_and_rnd_standardises_instead():
 @pytest.mark.parametrize("module, flags", [
     (prnd, ["--no-rnd-obs-norm", "--no-int-reward-norm"]), (pride, ["--no-int-reward-norm"]), (picm, []),
 ], ids=["rnd", "ride", "icm"])
-def test_no_im_input_scale_feeds_the_raw_codes_as_the_thesis_code(module, flags, tmp_path, monkeypatch):
-    """The ch. 4 grids' setting: the IM networks see the raw 7x7x3 codes (0..10), not codes / max."""
+def test_im_thesis_nets_are_the_thesis_codes_networks(module, flags, tmp_path, monkeypatch):
+    """The ch. 4 grids' setting: the IM networks see the raw 7x7x3 codes (0..10), not codes / max,
+    and start from the thesis code's orthogonal weights (test_thesis_im_networks_are_orthogonal)."""
     monkeypatch.chdir(tmp_path)
     built = []
     real = module.Embedding.__init__
 
-    def init(self, *a, **k):
-        real(self, *a, **k)
-        built.append(self.scale.tolist())
+    def init(self, obs_shape, im_network="default", scale_input=True, orthogonal=False):
+        real(self, obs_shape, im_network, scale_input, orthogonal)
+        built.append((self.scale.tolist(), orthogonal))
 
     monkeypatch.setattr(module.Embedding, "__init__", init)
     argv = ["--env", "MiniGrid-Empty-5x5-v0", "--num-envs", "2", "--num-steps", "16", "--total-timesteps", "32",
-            "--num-minibatches", "2", "--run-name", "s", "--progress-interval", "1000"] + flags
-    module.main(argv + ["--no-im-input-scale"])
-    assert built and all(scale == [1.0, 1.0, 1.0] for scale in built)
+            "--num-minibatches", "2", "--progress-interval", "1000"] + flags
+    module.main(argv + ["--run-name", "s", "--im-thesis-nets"])
+    assert built and all(b == ([1.0, 1.0, 1.0], True) for b in built)
     built.clear()
-    module.main(argv + ["--run-name", "t"])
-    assert built and all(scale == [10.0, 5.0, 2.0] for scale in built)  # the default: codes / each channel's max
+    module.main(argv + ["--run-name", "t"])  # the default: codes / each channel's max, PyTorch's init
+    assert built and all(b == ([10.0, 5.0, 2.0], False) for b in built)
+
+
+def orthogonal_with_gain(w, gain):
+    w = w.detach().reshape(w.shape[0], -1)
+    gram = w @ w.T if w.shape[0] <= w.shape[1] else w.T @ w
+    return torch.allclose(gram, gain ** 2 * torch.eye(gram.shape[0]), atol=1e-3)
+
+
+@pytest.mark.parametrize("im_network", ["default", "lightweight"])
+def test_thesis_im_networks_are_orthogonal(im_network):
+    """The thesis's code: orthogonal init with gain sqrt(2) in the embedding and the hidden layers,
+    gain 1 at the forward and inverse models' outputs, zero biases."""
+    e = pride.Embedding(OBS_SHAPE, im_network, scale_input=False, orthogonal=True)
+    layers = [m for m in e.net if isinstance(m, (nn.Conv2d, nn.Linear))]
+    assert layers and all(orthogonal_with_gain(m.weight, math.sqrt(2)) and not m.bias.any() for m in layers)
+    assert not any(orthogonal_with_gain(m.weight, math.sqrt(2)) for m in pride.Embedding(OBS_SHAPE, im_network).net
+                   if isinstance(m, (nn.Conv2d, nn.Linear)))  # PyTorch's default init otherwise
+    d = pride.Dynamics(OBS_SHAPE, 7, im_network, thesis_nets=True)
+    for model in (d.forward_model, d.inverse_model):
+        linears = [m for m in model if isinstance(m, nn.Linear)]
+        assert all(orthogonal_with_gain(m.weight, math.sqrt(2)) for m in linears[:-1])
+        assert orthogonal_with_gain(linears[-1].weight, 1.0) and not any(m.bias.any() for m in linears)
+    r = prnd.RND(OBS_SHAPE, im_network, obs_norm=False, thesis_nets=True)
+    assert r.target.scale.tolist() == [1.0, 1.0, 1.0]
+    assert all(orthogonal_with_gain(m.weight, math.sqrt(2)) for m in r.predictor.net if isinstance(m, nn.Conv2d))
 
 
 @pytest.mark.parametrize("module", [pride, picm])

@@ -281,7 +281,7 @@ def test_chapter_4_grids_use_raw_bonuses(name):
         assert "--int-reward-norm" not in run.flags
         assert _flag_values(run.flags)["--vf-coef"] == "0.5"  # c1 of Eq. 2.22 (the scripts' default is 0.25)
         if run.script in ("ppo_rnd.py", "ppo_ride.py", "ppo_icm.py"):  # the raw 7x7x3 codes, as the thesis's code
-            assert "--no-im-input-scale" in run.flags
+            assert "--im-thesis-nets" in run.flags
         flags = _flag_values(run.flags)
         if flags.get("--beta-schedule") == "adaptive":  # Table 4.2's G: the bonus before the episodic factor
             assert run.script == "ppo_ride.py" and "--adaptive-raw-bonus" in run.flags or flags["--episodic-scaling"] == "none"
