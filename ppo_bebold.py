@@ -22,7 +22,7 @@ the thesis (the why in docs/bebold.md): 16 minibatches of 128 and lr 3e-4 (thesi
 --num-minibatches 4 --learning-rate 1e-4 --ent-coef 0.01 --activation tanh --vf-coef 0.5
 
 Usage:  python ppo_bebold.py --env MiniGrid-KeyCorridorS4R3-v0
-Docs:   docs/bebold.md. Checks, checkpoints, signals, logging and evaluation are in the appendix.
+Docs:   docs/bebold.md. The appendix: env helpers (state_keys), checks, checkpoints, signals, logging.
 """
 
 import difflib
@@ -408,7 +408,7 @@ def train(args):
     trunc_value_buf = np.zeros((T, N), dtype=np.float32)  # V(real last obs) of truncated steps
 
     # A resumed run starts new episodes on new levels (episodes in flight are not saved).
-    next_obs, infos = envs.reset(seed=env_seeds(args.seed, N, offset=7919 * update))
+    next_obs, infos = envs.reset(seed=env_seeds(args.seed, N, offset=7919 * update))  # 7919: a prime
     for i in range(N):  # BeBold counts the first state of every episode (it is s_t of the first step)
         bebold.start(i, infos["state_key"][i] if args.count_key == "grid" else next_obs[i].tobytes())
     while update < num_updates and not run.stop:
@@ -760,7 +760,8 @@ class OptimalTracker:
 
     def load_state_dict(self, state):
         self.__dict__.update(state)
-        self.returns, self.lengths = deque(state["returns"], maxlen=100), deque(state["lengths"], maxlen=100)
+        self.returns = deque(state["returns"], maxlen=self.window)
+        self.lengths = deque(state["lengths"], maxlen=self.window)
 
 
 def evaluate(policy, args, run_dir, device, n_episodes):
@@ -774,8 +775,8 @@ def evaluate(policy, args, run_dir, device, n_episodes):
     while len(returns) < n_episodes:
         with torch.inference_mode():
             logits = policy(torch.as_tensor(obs, device=device).float())
-            action = torch.distributions.Categorical(logits=logits)
-        obs, _, terminated, truncated, infos = envs.step(action.sample().cpu().numpy())
+            dist = torch.distributions.Categorical(logits=logits)
+        obs, _, terminated, truncated, infos = envs.step(dist.sample().cpu().numpy())
         for i, fi in enumerate(split_autoreset(obs, terminated, truncated, infos)[1]):
             if fi is not None and "episode" in fi and share[i] > 0:
                 share[i] -= 1

@@ -9,12 +9,12 @@ opens from one side, on the thesis's extended map).
     --critic independent: V_ext(s), V_int(s) per agent (Setup 3: an LSTM(128) fed a_t, Table 3.1)
              centralized: one Q(s, a) over the union of actions, for both agents, and
                           V_x(s) = sum_{a in A_x} pi_x(a|s) Q(s, a)                       (Eq. 3.3)
-                          L = mean (Q(s_t, a_t) - Q_hat_t)^2, one step per agent's batch  (Eq. 3.4)
-             uvfa:        centralized, fed the agent id and the action taken a_t, LSTM(128)
+                          L = mean (Q(s_t, a_t) - Q_hat_t)^2 on each agent's batch in turn (Eq. 3.4)
+             uvfa:        centralized, fed the agent id and a_t (the action chosen at s_t), LSTM(128)
                           (Eq. 3.5, Table 3.1)
     curiosity (--curiosity none|independent|centralized, --curiosity-type counts|rnd):
       counts r_int = 1/sqrt(N(key)), key the agent's cell after the step in a 30 x 35 grid, or the
-      cell before it and the action (--curiosity-input state-action); rnd ||f(o') - f_t(o')||^2 on
+      cell before it and the action (--curiosity-input state-action); rnd mean_d (f(o')_d - f_t(o')_d)^2 on
       the newest frame, standardised and clipped (Eq. 3.7); both divided by sigma(G_int) (Eq. 3.6)
     --tree-filter (Sec. 3.3.2.2): the skilled agent's steps up to its last one that the
       non-skilled agent cannot reproduce do not count in the non-skilled view of shared counts
@@ -140,7 +140,7 @@ def cell_of(x, y):
 
 # The union action table over buttons [MOVE_FORWARD, TURN_RIGHT, TURN_LEFT, CROUCH or USE].
 # Actions 0-3 are both agents'; action 4 (crouch + forward, or USE) is the skilled agent's.
-ACTIONS = [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 0]]
+ACTIONS = [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 0]]  # forward, right, left, no-op
 SPECIAL = {1: [1, 0, 0, 1], 2: [1, 0, 0, 1], 3: [0, 0, 0, 1]}
 N_UNION = 5
 
@@ -223,8 +223,8 @@ class MyWayHome(gym.Env):
         _, _, _, door_before = self.last
         reward = self.game.make_action(self.actions[int(action)], self.frame_skip)
         terminated = self.game.is_episode_finished()
-        if terminated:  # at the goal; the frame is never used (no bootstrap from a terminal)
-            frame, (x, y), door = self.last[0], GOAL_XY[self.setup], self.last[3]
+        if terminated:  # at the goal: no bootstrap; RND sees a blank frame there, as the thesis's code
+            frame, (x, y), door = np.zeros_like(self.last[0]), GOAL_XY[self.setup], self.last[3]
         else:
             frame, x, y, door = self._read()
         shortcut = in_box(x, y, self.box, margin=16.0)
@@ -315,7 +315,7 @@ class Actor(nn.Module):
 class Critic(nn.Module):
     """kind independent: (V_ext, V_int) of shape (B, 1) each; centralized / uvfa: Q_ext and Q_int
     over the union of actions, (B, 5) each. recurrent (uvfa; independent in Setup 3, as the
-    thesis's code): fed the action just taken a_t (one-hot, and the agent id for uvfa) into an
+    thesis's code): fed a_t, the action chosen at s_t (one-hot, and the agent id for uvfa), into an
     LSTM(128); it takes sequences (T, N, ...) with the LSTM state of their first step."""
 
     def __init__(self, kind, bf16=False, recurrent=None):
@@ -545,7 +545,7 @@ def gae(rewards, values, next_values, terminals, ends, gamma, lam):
 
 def critic_values(critic, b, probs, agent_id, state0):
     """V_ext, V_int (T, N) of a rollout's states for agent `agent_id`: the critic's V, or Eq. 3.3
-    from its Q and the agent's probs (T, N, |A_x|); if recurrent also the LSTM state after each step."""
+    from its Q and the agent's probs (T, N, |A_x|); if recurrent also the LSTM states (Critic.forward's)."""
     obs = torch.as_tensor(b["obs"])
     T, N = obs.shape[:2]
     if critic.recurrent:
@@ -677,7 +677,7 @@ def train(args):
         # Setup 3's independent critics are recurrent and fed a_t, as the thesis's code (and uvfa)
         critics = [Critic("independent", args.bf16, recurrent=args.setup == 3) for _ in AGENTS]
     else:
-        critics = [Critic(args.critic, args.bf16)] * 2
+        critics = [Critic(args.critic, args.bf16)] * 2  # one network that both agents train
     critic_opts = [torch.optim.Adam(c.parameters(), lr=args.learning_rate, eps=args.adam_eps)
                    for c in critics]
     if critics[0] is critics[1]:
@@ -845,11 +845,14 @@ def train(args):
                 for k in range(2):
                     o = torch.as_tensor(buf[k]["obs"]).reshape((T * N, 4, 42, 42))
                     probs = [torch.softmax(actors[j](o), -1).reshape(T, N, -1) for j in range(2)]
-                    v = [critic_values(critics[j], buf[k], probs[j], j, buf[k]["lstm0"])[0].numpy()
+                    # V_ext ([0]) of critic j on agent k's states; another network starts from a blank state
+                    state0 = [buf[k]["lstm0"] if critics[j] is critics[k] else critics[j].initial_state(N)
+                              for j in range(2)]
+                    v = [critic_values(critics[j], buf[k], probs[j], j, state0[j])[0].numpy()
                          for j in range(2)]
                     maps.add_value_difference(buf[k]["cells"], v[0] - v[1])
 
-        # PPO: each actor on its own data; the critic one step per agent's batch -----------------
+        # PPO: each actor on its own data; the critic on each agent's batch in turn ----------------
         for k in range(2):
             logs.update(ppo_update(actors[k], actor_opts[k], critics[k], critic_opts[k], buf[k], args, k))
         if rnd is not None:  # RND learns once per iteration (centralized: both agents' frames in one step)

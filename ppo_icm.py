@@ -18,7 +18,7 @@ their own Adam. One value head, one GAE (Eq. 2.18). --int-reward-norm divides by
 PPO defaults are ppo_counts.py's (the thesis's ch. 4 values but c1).
 
 Usage:  python ppo_icm.py --env MiniGrid-MultiRoom-N7-S4-v0 --episodic-scaling first
-Docs:   docs/icm.md. Checks, checkpoints, signals, logging and evaluation are in the appendix.
+Docs:   docs/icm.md. The appendix: env helpers (state_keys), checks, checkpoints, signals, logging.
 """
 
 import difflib
@@ -534,7 +534,7 @@ def train(args):
     trunc_value_buf = np.zeros((T, N), dtype=np.float32)  # V(real last obs) of truncated steps
 
     # A resumed run starts new episodes on new levels (episodes in flight are not saved).
-    next_obs, infos = envs.reset(seed=env_seeds(args.seed, N, offset=7919 * update))
+    next_obs, infos = envs.reset(seed=env_seeds(args.seed, N, offset=7919 * update))  # 7919: a prime
     while update < num_updates and not run.stop:
         update += 1
         if args.anneal_lr:
@@ -901,7 +901,8 @@ class OptimalTracker:
 
     def load_state_dict(self, state):
         self.__dict__.update(state)
-        self.returns, self.lengths = deque(state["returns"], maxlen=100), deque(state["lengths"], maxlen=100)
+        self.returns = deque(state["returns"], maxlen=self.window)
+        self.lengths = deque(state["lengths"], maxlen=self.window)
 
 
 def evaluate(policy, args, run_dir, device, n_episodes):
@@ -915,8 +916,8 @@ def evaluate(policy, args, run_dir, device, n_episodes):
     while len(returns) < n_episodes:
         with torch.inference_mode():
             logits = policy(torch.as_tensor(obs, device=device).float())
-            action = torch.distributions.Categorical(logits=logits)
-        obs, _, terminated, truncated, infos = envs.step(action.sample().cpu().numpy())
+            dist = torch.distributions.Categorical(logits=logits)
+        obs, _, terminated, truncated, infos = envs.step(dist.sample().cpu().numpy())
         for i, fi in enumerate(split_autoreset(obs, terminated, truncated, infos)[1]):
             if fi is not None and "episode" in fi and share[i] > 0:
                 share[i] -= 1

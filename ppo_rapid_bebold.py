@@ -22,7 +22,7 @@ as the thesis's and RAPID's code). RAPID's original PPO: --num-envs 1 --num-step
 --num-minibatches 4 --learning-rate 1e-4
 
 Usage:  python ppo_rapid_bebold.py --env MiniGrid-MultiRoom-N7-S8-v0
-Docs:   docs/rapid_bebold.md. Checks, checkpoints, signals, logging and evaluation are in the appendix.
+Docs:   docs/rapid_bebold.md. The appendix: env helpers (state_keys), checks, checkpoints, signals, logging.
 """
 
 import difflib
@@ -593,7 +593,7 @@ def train(args):
     ep_ext, ep_gext, ep_gint, ep_discount = (np.zeros(N) for _ in range(4))
 
     # A resumed run starts new episodes on new levels (episodes in flight are not saved).
-    next_obs, infos = envs.reset(seed=env_seeds(args.seed, N, offset=7919 * update))
+    next_obs, infos = envs.reset(seed=env_seeds(args.seed, N, offset=7919 * update))  # 7919: a prime
     ep_level[:] = infos["level"]
     ep_discount[:] = 1.0
     if bonus is not None:  # BeBold counts the first state of every episode (s_t of its first step)
@@ -995,7 +995,8 @@ class OptimalTracker:
 
     def load_state_dict(self, state):
         self.__dict__.update(state)
-        self.returns, self.lengths = deque(state["returns"], maxlen=100), deque(state["lengths"], maxlen=100)
+        self.returns = deque(state["returns"], maxlen=self.window)
+        self.lengths = deque(state["lengths"], maxlen=self.window)
 
 
 def evaluate(policy, args, run_dir, device, n_episodes):
@@ -1009,8 +1010,8 @@ def evaluate(policy, args, run_dir, device, n_episodes):
     while len(returns) < n_episodes:
         with torch.inference_mode():
             logits = policy(torch.as_tensor(obs, device=device).float())
-            action = torch.distributions.Categorical(logits=logits)
-        obs, _, terminated, truncated, infos = envs.step(action.sample().cpu().numpy())
+            dist = torch.distributions.Categorical(logits=logits)
+        obs, _, terminated, truncated, infos = envs.step(dist.sample().cpu().numpy())
         for i, fi in enumerate(split_autoreset(obs, terminated, truncated, infos)[1]):
             if fi is not None and "episode" in fi and share[i] > 0:
                 share[i] -= 1

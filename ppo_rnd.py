@@ -21,7 +21,7 @@ raw bonuses: --no-rnd-obs-norm --no-int-reward-norm); the bonus is the mean squa
 the D features, as that code (RIDE and NovelD take an L2 norm).
 
 Usage:  python ppo_rnd.py --env MiniGrid-MultiRoom-N7-S4-v0 --episodic-scaling first
-Docs:   docs/rnd.md. Checks, checkpoints, signals, logging and evaluation are in the appendix.
+Docs:   docs/rnd.md. The appendix: env helpers (state_keys), checks, checkpoints, signals, logging.
 """
 
 import difflib
@@ -410,7 +410,8 @@ def init_obs_stats(obs_rms, args, run_dir):
 # [shared:beta] ------------------------------------------------------------------------------
 # Identical in ppo_counts, ppo_rnd and ppo_ride (the scripts of the thesis's Table 4.2).
 def parametric_beta(t, F, K, A, B):
-    """Eq. 4.7: a sigmoid decay from ~K at t=0 to ~A at t=F; B sets how smooth it is."""
+    """Eq. 4.7, A + (K - A) / (1 + exp(-16 B (1 - t / F)))^20: a decay from K / (1 + e^(-16 B))^20
+    at t = 0 (0.99 K for B = 0.5) to about A at t = F; B sets how smooth it is."""
     return A + (K - A) / (1.0 + np.exp(-16.0 * B * (1.0 - np.asarray(t, dtype=np.float64) / F))) ** 20
 
 
@@ -587,7 +588,7 @@ def train(args):
     trunc_value_buf = np.zeros((T, N), dtype=np.float32)  # V(real last obs) of truncated steps
 
     # A resumed run starts new episodes on new levels (episodes in flight are not saved).
-    next_obs, infos = envs.reset(seed=env_seeds(args.seed, N, offset=7919 * update))
+    next_obs, infos = envs.reset(seed=env_seeds(args.seed, N, offset=7919 * update))  # 7919: a prime
     while update < num_updates and not run.stop:
         update += 1
         if args.anneal_lr:
@@ -973,7 +974,8 @@ class OptimalTracker:
 
     def load_state_dict(self, state):
         self.__dict__.update(state)
-        self.returns, self.lengths = deque(state["returns"], maxlen=100), deque(state["lengths"], maxlen=100)
+        self.returns = deque(state["returns"], maxlen=self.window)
+        self.lengths = deque(state["lengths"], maxlen=self.window)
 
 
 def evaluate(policy, args, run_dir, device, n_episodes):
@@ -987,8 +989,8 @@ def evaluate(policy, args, run_dir, device, n_episodes):
     while len(returns) < n_episodes:
         with torch.inference_mode():
             logits = policy(torch.as_tensor(obs, device=device).float())
-            action = torch.distributions.Categorical(logits=logits)
-        obs, _, terminated, truncated, infos = envs.step(action.sample().cpu().numpy())
+            dist = torch.distributions.Categorical(logits=logits)
+        obs, _, terminated, truncated, infos = envs.step(dist.sample().cpu().numpy())
         for i, fi in enumerate(split_autoreset(obs, terminated, truncated, infos)[1]):
             if fi is not None and "episode" in fi and share[i] > 0:
                 share[i] -= 1

@@ -115,6 +115,16 @@ def test_the_door_opens_from_the_middle_right_room_only(game_at):
     assert not any(specials) and info["x"] > ph.special_box(3)[1]  # USE did nothing: still in the right room
 
 
+def test_the_goal_step_returns_a_blank_frame_as_the_thesis_code(game_at):
+    env = game_at(3, False, 1040, -400, 270)  # above the armour in the lengthened goal alcove, facing it
+    for _ in range(20):
+        frame, reward, terminated, _, info = env.step(FORWARD)
+        if terminated:
+            break
+    assert terminated and reward == 1.0 and not frame.any()  # RND's s' there: zeros, not the last view
+    assert (info["x"], info["y"]) == ph.GOAL_XY[3]
+
+
 def test_setup_3_starts_in_the_far_room_facing_north(tmp_path):
     wad = str(tmp_path / "s3.wad")
     ph.build_map(wad, 3, "very-sparse")
