@@ -8,16 +8,15 @@ Measures, in total agent steps/s (both agents together):
   skip 4, 42x42 frames, 4 stacked), random actions, no learning;
 - train: the script with its Setup 3 defaults, and with --bf16, as a subprocess (its
   summary.json: SPS and how the wall time splits between the rollout and the learning);
-- PPO update alone: both agents' `ppo_update` on random rollouts, timed: the ceiling that
-  4 epochs of the actor and the critic on every rollout put on any training run;
-- a bound from the cost of one agent step: the CPU time of the games and their wrappers
-  (this process and the game processes, from /proc) plus the floating-point work of the
-  rollout's forward passes and the PPO update (torch's FLOP counter) done at this machine's
-  float32 matrix-multiply peak, spread perfectly over all cores. No implementation of the
-  same algorithm on this machine runs faster.
-Repeats alternate between the measurements and medians are printed. The first seconds of a
-training run (building the maps, starting 6 games) count too, as they do for a user; runs of
-a few thousand steps therefore read a little lower than a long run. Run it on an idle machine.
+- train beside a busy process: the defaults while one single-threaded Python loop spins on this
+  machine (a shared machine; the issue asks for at least 45% of the idle figure);
+- PPO update alone: both agents' `ppo_update` on random rollouts, timed: what this
+  implementation's update costs per agent step (float32 and --bf16).
+It prints the ratios training / raw stepping and shared / idle. (An earlier version printed a
+"bound" for any implementation from the float32 matmul peak; bf16 on AMX and the games' idle
+handoffs made it wrong, so it is gone.) Repeats alternate between the measurements and medians
+are printed. The first seconds of a training run (building the maps, starting 6 games) count
+too, as they do for a user. Run it on an idle machine.
 """
 import argparse
 import json
@@ -32,26 +31,10 @@ import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPT = "ppo_hetero_centralized"
-THREADS = os.cpu_count()  # the matmul peak of the whole machine
-
-
-def children_cpu_s():
-    """CPU seconds (user + system) used so far by the live child processes (the games)."""
-    tick, me, total = os.sysconf("SC_CLK_TCK"), str(os.getpid()), 0.0
-    for pid in os.listdir("/proc"):
-        if pid.isdigit():
-            try:
-                with open(f"/proc/{pid}/stat") as f:
-                    fields = f.read().rsplit(")", 1)[1].split()
-            except OSError:  # gone meanwhile
-                continue
-            if fields[1] == me:  # fields[1] is the parent pid; 11, 12 are utime, stime
-                total += (int(fields[11]) + int(fields[12])) / tick
-    return total
 
 
 def raw_sps(steps, map_dir):
-    """Random play in both agents' games: agent steps/s, and CPU core-seconds per agent step."""
+    """Random play in both agents' games: agent steps/s."""
     sys.path.insert(0, ROOT)
     ph = __import__(SCRIPT)
     args = ph.resolve_args(ph.Args(map_dir=map_dir))
@@ -61,55 +44,14 @@ def raw_sps(steps, map_dir):
         e.reset(seed=[1 + 10000 * (k * e.num_envs + i) for i in range(e.num_envs)])
     rng = np.random.default_rng(0)
     start, n = time.perf_counter(), 0
-    cpu0 = time.process_time() + children_cpu_s()
     while n < 2 * steps:
         for e in envs:
             e.step(rng.integers(0, e.single_action_space.n, e.num_envs))
             n += e.num_envs
     sps = n / (time.perf_counter() - start)
-    cpu = (time.process_time() + children_cpu_s() - cpu0) / n
     for e in envs:
         e.close()
-    return sps, cpu
-
-
-def flops_per_agent_step():
-    """Floating-point operations per agent step of one training iteration, Setup 3 defaults:
-    the actor's forward pass on every state, the critic's pass for the values, and the PPO update."""
-    import torch
-    from torch.utils.flop_counter import FlopCounterMode
-
-    sys.path.insert(0, ROOT)
-    ph = __import__(SCRIPT)
-    args = ph.resolve_args(ph.Args())
-    T, N = args.num_steps, args.num_envs_per_agent
-    critic = ph.Critic(args.critic)
-    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.learning_rate)
-    counter = FlopCounterMode(display=False)
-    with counter:
-        for k, b in enumerate(random_rollouts(args, critic)):
-            actor = ph.Actor(b["n"])
-            with torch.no_grad():
-                probs = torch.softmax(actor(torch.as_tensor(b["obs"]).reshape(T * N, 4, 42, 42)), -1)
-                ph.critic_values(critic, b, probs.reshape(T, N, -1), k, b["lstm0"])
-            ph.ppo_update(actor, torch.optim.Adam(actor.parameters()), critic, critic_opt, b, args, k)
-    return counter.get_total_flops() / (2 * T * N)
-
-
-def matmul_peak_flops(threads):
-    """This machine's float32 matrix-multiply rate (2048 x 2048, best of 3), FLOP/s."""
-    import torch
-
-    torch.set_num_threads(threads)
-    a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
-    a @ b
-    best = 0.0
-    for _ in range(3):
-        start = time.perf_counter()
-        for _ in range(5):
-            a @ b
-        best = max(best, 5 * 2 * 2048 ** 3 / (time.perf_counter() - start))
-    return best
+    return sps
 
 
 def random_rollouts(args, critic):
@@ -127,10 +69,9 @@ def random_rollouts(args, critic):
     return out
 
 
-def update_bound_sps(bf16, repeats=5):
-    """Agent steps/s that the PPO update alone allows: both agents' ppo_update (4 epochs of the
-    actor and the UVFA critic on a rollout of 50 x 3 states each) on random data, timed. No
-    training run can be faster than this, whatever the games and the rollout cost."""
+def update_sps(bf16, repeats=5):
+    """Agent steps/s of the PPO update alone: both agents' ppo_update (4 epochs of the actor and
+    the UVFA critic on a rollout of 50 x 3 states each) on random data, timed."""
     import torch
 
     sys.path.insert(0, ROOT)
@@ -153,7 +94,20 @@ def update_bound_sps(bf16, repeats=5):
     return 2 * T * N / statistics.median(times[1:])
 
 
-def train(steps, map_dir, extra=()):
+BUSY = "while True:\n    pass\n"  # one single-threaded Python loop: another user's job
+
+
+def train(steps, map_dir, extra=(), busy=False):
+    spinner = subprocess.Popen([sys.executable, "-c", BUSY]) if busy else None
+    try:
+        return _train(steps, map_dir, extra)
+    finally:
+        if spinner is not None:
+            spinner.kill()
+            spinner.wait()
+
+
+def _train(steps, map_dir, extra):
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [sys.executable, os.path.join(ROOT, f"{SCRIPT}.py"), "--total-timesteps", str(steps), "--run-name", "bench",
                "--progress-interval", "1e9", "--no-save-images", "--map-dir", map_dir, *extra]
@@ -176,19 +130,18 @@ def main():
     if a.steps <= 0 or a.raw_steps <= 0 or a.repeats <= 0:
         p.error("--steps, --raw-steps and --repeats must be positive")
     rows = {"raw (random actions)": [], "train (defaults)": [], "train --bf16": [],
-            "PPO update alone (bound)": [], "PPO update alone, --bf16 (bound)": []}
-    learn_frac = {"train (defaults)": [], "train --bf16": []}
-    env_cpu, peaks = [], []
+            "train (defaults), one busy process beside it": [],
+            "PPO update alone": [], "PPO update alone, --bf16": []}
+    learn_frac = {name: [] for name in rows if name.startswith("train")}
+    trains = (("train (defaults)", (), False), ("train --bf16", ("--bf16",), False),
+              ("train (defaults), one busy process beside it", (), True))
     with tempfile.TemporaryDirectory() as map_dir:
         for _ in range(a.repeats):
-            sps, cpu = raw_sps(a.raw_steps, map_dir)
-            rows["raw (random actions)"].append(sps)
-            env_cpu.append(cpu)
-            peaks.append(matmul_peak_flops(THREADS))
-            rows["PPO update alone (bound)"].append(update_bound_sps(False, 1 if a.quick else 5))
-            rows["PPO update alone, --bf16 (bound)"].append(update_bound_sps(True, 1 if a.quick else 5))
-            for name, extra in (("train (defaults)", ()), ("train --bf16", ("--bf16",))):
-                sps, frac = train(a.steps, map_dir, extra)
+            rows["raw (random actions)"].append(raw_sps(a.raw_steps, map_dir))
+            rows["PPO update alone"].append(update_sps(False, 1 if a.quick else 5))
+            rows["PPO update alone, --bf16"].append(update_sps(True, 1 if a.quick else 5))
+            for name, extra, busy in trains:
+                sps, frac = train(a.steps, map_dir, extra, busy)
                 rows[name].append(sps)
                 learn_frac[name].append(frac)
     medians = {name: statistics.median(v) for name, v in rows.items()}
@@ -198,17 +151,12 @@ def main():
     for name, m in medians.items():
         frac = f"{statistics.median(learn_frac[name]):.0%}" if name in learn_frac else "-"
         print(f"| {name} | {m:,.0f} | {frac} |")
-    # the cost bound: per agent step, the games' CPU time and the FLOPs at the matmul peak, on all cores
-    cores, flops, peak, cpu = os.cpu_count(), flops_per_agent_step(), max(peaks), statistics.median(env_cpu)
-    bound = 1.0 / (cpu / cores + flops / peak)
-    print(f"bound from the cost of an agent step: {bound:,.0f} agent steps/s (games and wrappers "
-          f"{1e3 * cpu:.2f} CPU-ms per step; rollout forward passes and PPO update {flops / 1e6:.1f} MFLOP per step "
-          f"at the float32 matmul peak of {peak / 1e9:.0f} GFLOP/s on {THREADS} threads; {cores} cores)")
-    cost = {"bound_sps": bound, "env_cpu_s_per_step": cpu, "flops_per_step": flops, "matmul_peak_flops": peak,
-            "cores": cores}
+    ratios = {"train / raw": medians["train (defaults)"] / medians["raw (random actions)"],
+              "shared / idle": medians["train (defaults), one busy process beside it"] / medians["train (defaults)"]}
+    print("ratios: " + ", ".join(f"{k} {v:.2f}" for k, v in ratios.items()))
     if a.json:
         with open(a.json, "w") as f:
-            json.dump({"medians": medians, "runs": rows, "learn_fraction": learn_frac, "cost": cost}, f, indent=2)
+            json.dump({"medians": medians, "runs": rows, "learn_fraction": learn_frac, "ratios": ratios}, f, indent=2)
     return medians
 
 

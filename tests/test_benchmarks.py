@@ -30,16 +30,16 @@ def test_hetero_throughput_quick(tmp_path):
                           "--json", str(tmp_path / "t.json")], cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr
     assert f"{os.cpu_count()} cores" in out.stdout
-    for name in ["raw (random actions)", "train (defaults)", "train --bf16", "PPO update alone (bound)",
-                 "PPO update alone, --bf16 (bound)"]:
+    for name in ["raw (random actions)", "train (defaults)", "train --bf16",
+                 "train (defaults), one busy process beside it", "PPO update alone", "PPO update alone, --bf16"]:
         m = re.search(re.escape(f"| {name} | ") + r"([\d,]+) \|", out.stdout)
         assert m and float(m.group(1).replace(",", "")) > 0, out.stdout
     import json
     saved = json.loads((tmp_path / "t.json").read_text())
     assert all(0 < f[0] < 1 for f in saved["learn_fraction"].values())
-    cost = saved["cost"]
-    # the bound is the one-line formula over the measured parts, and the update's work is ~100 MFLOP per step
-    assert cost["bound_sps"] == pytest.approx(
-        1 / (cost["env_cpu_s_per_step"] / cost["cores"] + cost["flops_per_step"] / cost["matmul_peak_flops"]))
-    assert 5e7 < cost["flops_per_step"] < 2e8 and cost["env_cpu_s_per_step"] > 0
-    assert re.search(r"bound from the cost of an agent step: [\d,]+ agent steps/s", out.stdout), out.stdout
+    m = saved["medians"]  # the printed ratios are the medians' own
+    assert saved["ratios"]["train / raw"] == pytest.approx(m["train (defaults)"] / m["raw (random actions)"])
+    assert saved["ratios"]["shared / idle"] == pytest.approx(
+        m["train (defaults), one busy process beside it"] / m["train (defaults)"])
+    assert re.search(r"ratios: train / raw [\d.]+, shared / idle [\d.]+", out.stdout), out.stdout
+    assert "bound" not in out.stdout
