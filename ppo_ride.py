@@ -720,6 +720,8 @@ def check_args(args):
         raise ConfigError(f"--adaptive-window must not be negative, got {args.adaptive_window}")
     if args.beta_schedule == "ngu" and args.num_envs < 2:
         raise ConfigError("--beta-schedule ngu needs at least 2 envs (one per beta)")
+    if args.adaptive_raw_bonus and args.beta_schedule != "adaptive":
+        raise ConfigError("--adaptive-raw-bonus needs --beta-schedule adaptive (it sets what that averages)")
     for name in ("im_learning_rate", "im_max_grad_norm"):
         if not getattr(args, name) > 0:
             raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")

@@ -20,6 +20,7 @@ MODULES = [prnd, pride, picm]
     (prnd, ["--im-learning-rate", "0"], "--im-learning-rate must be positive"),
     (pride, ["--forward-coef", "-1"], "--forward-coef must not be negative"),
     (pride, ["--im-epochs", "0"], "--im-epochs must be positive"),
+    (pride, ["--adaptive-raw-bonus"], "--adaptive-raw-bonus needs --beta-schedule adaptive"),
     (picm, ["--inverse-coef", "-0.1"], "--inverse-coef must not be negative"),
     (picm, ["--beta", "-1"], "--beta must not be negative"),
 ])
