@@ -311,3 +311,18 @@ def test_random_agent_hetero_counts_games_and_wins(monkeypatch, capsys):
     assert rah.totals(4, 1, 1, [300])["standard_error"] == pytest.approx((0.25 * 0.75 / 4) ** 0.5)
     rah.main(["--games", "1", "--max-steps", "5"])
     assert json.loads(capsys.readouterr().out.splitlines()[-1])["games"] == 1
+
+
+def test_the_reproduction_queue_names_runnable_grids(capsys):
+    """Every run_grid line of benchmarks/reproduction_queue.sh expands to runs (checked with --dry-run)."""
+    import shlex
+
+    text = open(os.path.join(ROOT, "benchmarks", "reproduction_queue.sh")).read().replace("\\\n", " ")
+    env = {"MN7S4": "MiniGrid-MultiRoom-N7-S4-v0", "MN7S8": "MiniGrid-MultiRoom-N7-S8-v0"}
+    lines = [line.strip() for line in text.splitlines() if line.strip().startswith("$G ")]
+    assert len(lines) == 7
+    for line in lines:
+        words = [w[1:] if w.startswith("$") else w for w in shlex.split(line)[1:] if w != "$W"]
+        argv = [env.get(w, w) for w in words]
+        assert run_grid.main(argv + ["--dry-run"]) == 0, line
+        assert "ppo_" in capsys.readouterr().out, line  # at least one run listed
