@@ -18,4 +18,4 @@ $G benchmarks/grids/ch4_networks.json --only RIDE_lw_im RIDE_lw_tot --envs $MN7S
     --max-timesteps 4000000 --stop-at-optimal $W
 # the headline command's check (KS4R3, 10M) and the RIDE --int-reward-norm study (KS3R3, 7M)
 $G benchmarks/grids/repo_checks.json --only BeBold --envs MiniGrid-KeyCorridorS4R3-v0 --stop-at-optimal $W
-$G benchmarks/grids/ride_int_reward_norm.json --stop-at-optimal $W  # 9 runs
+$G benchmarks/grids/ride_int_reward_norm.json --stop-at-optimal $W
