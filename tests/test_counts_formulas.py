@@ -107,6 +107,16 @@ def test_optimal_tracker_needs_a_full_window():
     assert tr2.frames_to_95 == 100 and tr2.frames_to_optimal is None
 
 
+def test_optimal_tracker_restores_its_own_window():
+    tr = pc.OptimalTracker(0.5, window=3)
+    for r in (0.0, 0.0, 1.0, 1.0):
+        tr.add(r, 10, 1)
+    back = pc.OptimalTracker(0.5, window=3)
+    back.load_state_dict(tr.state_dict())
+    back.add(1.0, 10, 2)  # the window of 3 drops the last 0: mean 1
+    assert back.returns.maxlen == 3 and back.mean_return() == 1.0
+
+
 def test_explained_variance():
     assert pc.explained_variance(np.array([1.0, 2.0, 3.0]), np.array([1.0, 2.0, 3.0])) == pytest.approx(1.0)
     assert pc.explained_variance(np.array([2.0, 2.0, 2.0]), np.array([1.0, 2.0, 3.0])) == pytest.approx(0.0)

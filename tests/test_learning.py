@@ -11,20 +11,18 @@ Measured here (seed 1, one torch thread, the single-process loop, so a run repea
   ppo_bebold (defaults), MN4S4, 160k frames: 0.70 / 0.00 (0.00 still at 280k)
 The ViZDoom script has no such test: its agents need hundreds of episodes (hours here).
 """
-import gymnasium as gym
+import os
+import sys
+
 import pytest
 
 import ppo_bebold as pb
 import ppo_counts as pc
 import ppo_rnd as prnd
+from conftest import ROOT
 
-
-def multiroom(rooms):
-    env_id = f"MiniGrid-MultiRoom-N{rooms}-S4-v0"
-    if env_id not in gym.registry:
-        gym.register(env_id, entry_point="minigrid.envs:MultiRoomEnv",
-                     kwargs={"minNumRooms": rooms, "maxNumRooms": rooms, "maxRoomSize": 4})
-    return env_id
+sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+from small_mazes import register as multiroom  # noqa: E402  (the small mazes, registered once)
 
 
 @pytest.mark.parametrize("module, rooms, frames, extra", [

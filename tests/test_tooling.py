@@ -307,8 +307,9 @@ def test_random_agent_hetero_counts_games_and_wins(monkeypatch, capsys):
 
     row = rah.play(3, True, games=2, seed=1, max_steps=20)  # 20 steps never reach the goal
     assert (row["games"], row["success_rate"], row["success_through_shortcut"]) == (2, 0.0, 0.0)
-    assert rah.totals(4, 1, 1, [300])["success_rate"] == 0.25
-    assert rah.totals(4, 1, 1, [300])["standard_error"] == pytest.approx((0.25 * 0.75 / 4) ** 0.5)
+    row = rah.totals(4, 2, 1, [300, 200])  # 2 of 4 won, 1 of them through the shortcut
+    assert (row["success_rate"], row["success_through_shortcut"], row["mean_steps_of_successes"]) == (0.5, 0.25, 250)
+    assert row["standard_error"] == pytest.approx((0.5 * 0.5 / 4) ** 0.5)
     rah.main(["--games", "1", "--max-steps", "5"])
     assert json.loads(capsys.readouterr().out.splitlines()[-1])["games"] == 1
 
