@@ -22,7 +22,7 @@ the thesis (the why in docs/bebold.md): 16 minibatches of 128 and lr 3e-4 (thesi
 --num-minibatches 4 --learning-rate 1e-4 --ent-coef 0.01 --activation tanh --vf-coef 0.5
 
 Usage:  python ppo_bebold.py --env MiniGrid-KeyCorridorS4R3-v0
-Docs:   docs/bebold.md. The appendix: env helpers (state_keys), checks, checkpoints, signals, logging.
+Docs:   docs/bebold.md. The appendix: envs and levels, checks, checkpoints, signals, logging.
 """
 
 import difflib
@@ -101,11 +101,6 @@ class Args:
 
 # [shared:env] -------------------------------------------------------------------------------
 # Identical in every MiniGrid script of this repo (tests/test_shared_blocks.py checks it).
-def env_seeds(seed, num_envs, offset=0):
-    """Env i gets seed + 10000 * i (as the thesis's code); offset moves a resumed run to new levels."""
-    return [seed + 10000 * i + offset for i in range(num_envs)]
-
-
 def split_autoreset(next_obs, terminated, truncated, infos):
     """gymnasium 1.x SAME_STEP autoreset: the step that ends an episode returns the reset
     observation, and the real last one is infos["final_obs"][i]. Returns (real next obs, per-env
@@ -123,74 +118,6 @@ def split_autoreset(next_obs, terminated, truncated, infos):
 
 
 # [/shared:env] ------------------------------------------------------------------------------
-
-
-# [shared:levels] ----------------------------------------------------------------------------
-# Identical in the chapter 5 scripts (ppo_bebold, ppo_rapid_bebold): --num-levels K (Fig. 5.10).
-class FixedLevels(gym.Wrapper):
-    """--num-levels K: every reset regenerates one of K fixed levels (thesis Fig. 5.10). A seeded
-    reset (the vector env's first) seeds the draw; each autoreset draws the next level from it."""
-
-    def __init__(self, env, level_seeds):
-        super().__init__(env)
-        self.level_seeds = [int(s) for s in level_seeds]
-        self.draw = np.random.default_rng(0)
-
-    def reset(self, *, seed=None, options=None):
-        if seed is not None:
-            self.draw = np.random.default_rng(seed)
-        level = self.level_seeds[self.draw.integers(len(self.level_seeds))]
-        return self.env.reset(seed=level, options=options)
-
-
-def level_seeds(seed, num_levels):
-    """The K level seeds of a run: drawn from the run's seed, so other seeds get other levels."""
-    return np.random.SeedSequence(seed).generate_state(num_levels).tolist()
-
-
-class LevelId(gym.Wrapper):
-    """Adds info["level"] at every reset: a CRC32 of the initial grid and agent pose, the same for
-    the same level whatever seed produced it (a buffer's diversity of levels is measured with it)."""
-
-    def reset(self, **kwargs):
-        obs, info = self.env.reset(**kwargs)
-        env = self.env.unwrapped
-        pose = np.array([*env.agent_pos, env.agent_dir], dtype=np.uint8).tobytes()
-        info["level"] = zlib.crc32(env.grid.encode().tobytes() + pose)
-        return obs, info
-
-
-def make_env(env_id, idx, args, run_dir):
-    def thunk():
-        if args.capture_video and idx == 0:
-            env = gym.make(env_id, render_mode="rgb_array")
-            env = gym.wrappers.RecordVideo(env, os.path.join(run_dir, "videos"), disable_logger=True)
-        else:
-            env = gym.make(env_id)
-        if args.num_levels > 0:
-            env = FixedLevels(env, level_seeds(args.seed, args.num_levels))
-        env = LevelId(env)
-        env = ImgObsWrapper(env)  # the 7x7x3 egocentric view as raw integer codes
-        if args.count_key == "grid":
-            env = FullStateKey(env)
-        return gym.wrappers.RecordEpisodeStatistics(env)
-
-    return thunk
-
-
-def make_envs(args, run_dir, num_envs=None, capture_video=None):
-    """gymnasium's SyncVectorEnv in this process: the fastest here once the machine is shared
-    (docs/results.md, throughput)."""
-    env_args = args if capture_video is None else _replace(args, capture_video=capture_video)
-    env_fns = [make_env(args.env_id, i, env_args, run_dir) for i in range(num_envs or args.num_envs)]
-    return gym.vector.SyncVectorEnv(env_fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-
-
-def eval_args(args):
-    return _replace(args, num_levels=0)  # evaluation is on new levels
-
-
-# [/shared:levels] ---------------------------------------------------------------------------
 
 
 # [shared:networks] --------------------------------------------------------------------------
@@ -249,13 +176,6 @@ class Agent(nn.Module):
 
     def get_value(self, obs):
         return self.forward(obs)[1]
-
-    def parameter_counts(self):
-        """Table 4.4's actor, critic (lightweight) and actor+critic parameter counts."""
-        if self.network == "default":
-            return {"actor_critic": parameter_count(self)}
-        return {"actor": parameter_count(self.actor), "critic": parameter_count(self.critic),
-                "actor_critic": parameter_count(self)}
 
     def get_action_and_value(self, obs, action=None):
         logits, value = self.forward(obs)
@@ -376,14 +296,7 @@ def ppo_update(agent, optimizer, args, b, device):
 
 def train(args):
     run_dir, ckpt = open_run(args, resume_keys=("network", "episodic_scaling", "count_key", "num_levels"))
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    torch.backends.cudnn.deterministic = args.torch_deterministic
-    if args.torch_threads > 0:
-        torch.set_num_threads(args.torch_threads)
-    torch.distributions.Distribution.set_default_validate_args(False)  # checks cost ~30% of a forward
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    device = seeded_device(args)
 
     envs = make_envs(args, run_dir)
     obs_shape = envs.single_observation_space.shape
@@ -409,8 +322,8 @@ def train(args):
 
     # A resumed run starts new episodes on new levels (episodes in flight are not saved).
     next_obs, infos = envs.reset(seed=env_seeds(args.seed, N, offset=7919 * update))  # 7919: a prime
-    for i in range(N):  # BeBold counts the first state of every episode (it is s_t of the first step)
-        bebold.start(i, infos["state_key"][i] if args.count_key == "grid" else next_obs[i].tobytes())
+    for i, key in enumerate(state_keys(args, next_obs, [None] * N, infos)):
+        bebold.start(i, key)  # BeBold counts the first state of every episode (s_t of its first step)
     while update < num_updates and not run.stop:
         update += 1
         if args.anneal_lr:
@@ -435,10 +348,7 @@ def train(args):
             dones_buf[step] = done
             # BeBold: from s to the real s'; an episode that ended starts from its reset state
             keys = state_keys(args, real_next_obs, final_infos, infos)
-            if args.count_key == "grid":
-                reset_keys = infos["state_key"]
-            else:
-                reset_keys = [o.tobytes() if d else None for o, d in zip(next_obs, done)]
+            reset_keys = state_keys(args, next_obs, [None] * N, infos)  # where done: the new episode's s_0
             r_int_buf[step] = bebold(keys, done, reset_keys)
 
             trunc_only = np.logical_and(truncated, np.logical_not(terminated))
@@ -481,18 +391,91 @@ def train(args):
     envs.close()
 
     return run.finish(lambda obs: agent(obs)[0], device, unique_states=len(bebold.counts),
-                      parameters=agent.parameter_counts())
+                      parameters=network_parameters(agent))
 
 
-# ===== Run management (skip on first reading): envs, checks, checkpoints, signals, logging, evaluation
+# ===== Appendix (skip on first reading): envs and levels, checks, checkpoints, signals, logging, evaluation
 def check_args(args):
     check_common_args(args)
     if args.num_levels < 0:
         raise ConfigError(f"--num-levels must not be negative, got {args.num_levels}")
 
 
+# [shared:levels] ----------------------------------------------------------------------------
+# Identical in the chapter 5 scripts (ppo_bebold, ppo_rapid_bebold): --num-levels K (Fig. 5.10).
+class FixedLevels(gym.Wrapper):
+    """--num-levels K: every reset regenerates one of K fixed levels (thesis Fig. 5.10). A seeded
+    reset (the vector env's first) seeds the draw; each autoreset draws the next level from it."""
+
+    def __init__(self, env, level_seeds):
+        super().__init__(env)
+        self.level_seeds = [int(s) for s in level_seeds]
+        self.draw = np.random.default_rng(0)
+
+    def reset(self, *, seed=None, options=None):
+        if seed is not None:
+            self.draw = np.random.default_rng(seed)
+        level = self.level_seeds[self.draw.integers(len(self.level_seeds))]
+        return self.env.reset(seed=level, options=options)
+
+
+def level_seeds(seed, num_levels):
+    """The K level seeds of a run: drawn from the run's seed, so other seeds get other levels."""
+    return np.random.SeedSequence(seed).generate_state(num_levels).tolist()
+
+
+class LevelId(gym.Wrapper):
+    """Adds info["level"] at every reset: a CRC32 of the initial grid and agent pose, the same for
+    the same level whatever seed produced it (a buffer's diversity of levels is measured with it)."""
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        env = self.env.unwrapped
+        pose = np.array([*env.agent_pos, env.agent_dir], dtype=np.uint8).tobytes()
+        info["level"] = zlib.crc32(env.grid.encode().tobytes() + pose)
+        return obs, info
+
+
+def make_env(env_id, idx, args, run_dir):
+    def thunk():
+        if args.capture_video and idx == 0:
+            env = gym.make(env_id, render_mode="rgb_array")
+            env = gym.wrappers.RecordVideo(env, os.path.join(run_dir, "videos"), disable_logger=True)
+        else:
+            env = gym.make(env_id)
+        if args.num_levels > 0:
+            env = FixedLevels(env, level_seeds(args.seed, args.num_levels))
+        env = LevelId(env)
+        env = ImgObsWrapper(env)  # the 7x7x3 egocentric view as raw integer codes
+        if args.count_key == "grid":
+            env = FullStateKey(env)
+        return gym.wrappers.RecordEpisodeStatistics(env)
+
+    return thunk
+
+
+def make_envs(args, run_dir, num_envs=None, capture_video=None):
+    """gymnasium's SyncVectorEnv in this process: the fastest here once the machine is shared
+    (docs/results.md, throughput)."""
+    env_args = args if capture_video is None else _replace(args, capture_video=capture_video)
+    env_fns = [make_env(args.env_id, i, env_args, run_dir) for i in range(num_envs or args.num_envs)]
+    return gym.vector.SyncVectorEnv(env_fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+
+
+def eval_args(args):
+    return _replace(args, num_levels=0)  # evaluation is on new levels
+
+
+# [/shared:levels] ---------------------------------------------------------------------------
+
+
 # [shared:env_details] -----------------------------------------------------------------------
 # Identical in every MiniGrid script of this repo: the env helpers train calls.
+def env_seeds(seed, num_envs, offset=0):
+    """Env i gets seed + 10000 * i (as the thesis's code); offset moves a resumed run to new levels."""
+    return [seed + 10000 * i + offset for i in range(num_envs)]
+
+
 def state_keys(args, real_next_obs, final_infos, infos):
     """The count key of each env's real s': its 7x7x3 view, or with --count-key grid its full grid
     state (from final_info where the episode ended, not the reset state's)."""
@@ -619,6 +602,18 @@ def open_run(args, resume_keys):
     with open(os.path.join(run_dir, "config.json"), "w") as f:
         json.dump(vars(args), f, indent=2)
     return run_dir, ckpt
+
+
+def seeded_device(args):
+    """Seeds python, numpy and torch, sets the torch threads, and returns the device."""
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    if args.torch_threads > 0:
+        torch.set_num_threads(args.torch_threads)
+    torch.distributions.Distribution.set_default_validate_args(False)  # checks cost ~30% of a forward
+    return torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
 
 class Run:
@@ -785,6 +780,14 @@ def evaluate(policy, args, run_dir, device, n_episodes):
     envs.close()
     return {"eval/episodic_return": float(np.mean(returns)), "eval/episodic_length": float(np.mean(lengths)),
             "eval/episodes": len(returns)}
+
+
+def network_parameters(agent, **modules):
+    """Table 4.4's parameter counts: actor and critic (lightweight), actor+critic, then `modules`."""
+    counts = {} if agent.network == "default" else {"actor": parameter_count(agent.actor),
+                                                    "critic": parameter_count(agent.critic)}
+    return {**counts, "actor_critic": parameter_count(agent),
+            **{name: parameter_count(m) for name, m in modules.items()}}
 
 
 def parameter_count(module):

@@ -21,7 +21,7 @@ thesis and its code (the why in docs/counts.md):
 - r is not divided by (1 + beta) (``--divide-by-one-plus-beta`` does, as that code).
 
 Usage:  python ppo_counts.py --env MiniGrid-MultiRoom-N7-S4-v0 --episodic-scaling ep
-Docs:   docs/counts.md. The appendix: env helpers (state_keys), checks, checkpoints, signals, logging.
+Docs:   docs/counts.md. The appendix: envs, the beta schedules, checks, checkpoints, signals, logging.
 """
 
 import difflib
@@ -103,11 +103,6 @@ class Args:
 
 # [shared:env] -------------------------------------------------------------------------------
 # Identical in every MiniGrid script of this repo (tests/test_shared_blocks.py checks it).
-def env_seeds(seed, num_envs, offset=0):
-    """Env i gets seed + 10000 * i (as the thesis's code); offset moves a resumed run to new levels."""
-    return [seed + 10000 * i + offset for i in range(num_envs)]
-
-
 def split_autoreset(next_obs, terminated, truncated, infos):
     """gymnasium 1.x SAME_STEP autoreset: the step that ends an episode returns the reset
     observation, and the real last one is infos["final_obs"][i]. Returns (real next obs, per-env
@@ -125,38 +120,6 @@ def split_autoreset(next_obs, terminated, truncated, infos):
 
 
 # [/shared:env] ------------------------------------------------------------------------------
-
-
-# [shared:make_env] --------------------------------------------------------------------------
-# Identical in the chapter 4 scripts (ppo_counts, ppo_rnd, ppo_ride, ppo_icm).
-def make_env(env_id, idx, args, run_dir):
-    def thunk():
-        if args.capture_video and idx == 0:
-            env = gym.make(env_id, render_mode="rgb_array")
-            env = gym.wrappers.RecordVideo(env, os.path.join(run_dir, "videos"), disable_logger=True)
-        else:
-            env = gym.make(env_id)
-        env = ImgObsWrapper(env)  # the 7x7x3 egocentric view as raw integer codes
-        if args.count_key == "grid":
-            env = FullStateKey(env)
-        return gym.wrappers.RecordEpisodeStatistics(env)
-
-    return thunk
-
-
-def make_envs(args, run_dir, num_envs=None, capture_video=None):
-    """gymnasium's SyncVectorEnv in this process: the fastest here once the machine is shared
-    (docs/results.md, throughput)."""
-    env_args = args if capture_video is None else _replace(args, capture_video=capture_video)
-    env_fns = [make_env(args.env_id, i, env_args, run_dir) for i in range(num_envs or args.num_envs)]
-    return gym.vector.SyncVectorEnv(env_fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-
-
-def eval_args(args):
-    return args  # chapter 4 trains on a new level every episode: evaluation needs no change
-
-
-# [/shared:make_env] -------------------------------------------------------------------------
 
 
 # [shared:networks] --------------------------------------------------------------------------
@@ -219,13 +182,6 @@ class Agent(nn.Module):
     def get_value(self, obs, extra=None):
         return self.forward(obs, extra)[1]
 
-    def parameter_counts(self):
-        """Table 4.4's actor, critic (lightweight) and actor+critic parameter counts."""
-        if self.network == "default":
-            return {"actor_critic": parameter_count(self)}
-        return {"actor": parameter_count(self.actor), "critic": parameter_count(self.critic),
-                "actor_critic": parameter_count(self)}
-
     def get_action_and_value(self, obs, extra=None, action=None):
         logits, value = self.forward(obs, extra)
         dist = torch.distributions.Categorical(logits=logits)
@@ -266,68 +222,6 @@ class CountBonus:
             if dones[i]:
                 self.episodic[i].clear()
         return r
-
-
-# [shared:beta] ------------------------------------------------------------------------------
-# Identical in ppo_counts, ppo_rnd and ppo_ride (the scripts of the thesis's Table 4.2).
-def parametric_beta(t, F, K, A, B):
-    """Eq. 4.7, A + (K - A) / (1 + exp(-16 B (1 - t / F)))^20: a decay from K / (1 + e^(-16 B))^20
-    at t = 0 (0.99 K for B = 0.5) to about A at t = F; B sets how smooth it is."""
-    return A + (K - A) / (1.0 + np.exp(-16.0 * B * (1.0 - np.asarray(t, dtype=np.float64) / F))) ** 20
-
-
-def ngu_betas(beta, num_envs, smoothness):
-    """One fixed beta per env from the Eq. 4.7 curve with F = num_envs; the last env gets 0."""
-    betas = parametric_beta(np.arange(num_envs), num_envs, beta, beta / 100.0, smoothness)
-    betas[-1] = 0.0
-    return betas.astype(np.float32)
-
-
-class AdaptiveBeta:
-    """Eq. 4.8 (window 0: whole history) and Eq. 4.9 (window w: last w rollouts), per env."""
-
-    def __init__(self, beta, num_envs, window=0):
-        self.beta = beta
-        self.window = window
-        self.history = [deque(maxlen=window or None) for _ in range(num_envs)]
-
-    def __call__(self, G):
-        """G: (num_envs,) intrinsic return of the current rollout. Returns beta per env."""
-        out = np.empty(len(G), dtype=np.float32)
-        for i, g in enumerate(G):
-            self.history[i].append(float(g))
-            H = sum(self.history[i]) / len(self.history[i])
-            out[i] = self.beta * (min(g / H, 1.0) if H > 0 else 1.0)
-        return out
-
-    def state_dict(self):
-        return {"window": self.window, "history": [list(h) for h in self.history]}
-
-    def load_state_dict(self, state):
-        self.history = [deque(h, maxlen=self.window or None) for h in state["history"]]
-
-
-def rollout_beta(args, adaptive, env_betas, r_int, step0):
-    """beta_t of every (step, env) of a (T, N) rollout under --beta-schedule."""
-    T, N = r_int.shape
-    if args.beta_schedule == "static":
-        return np.full((T, N), args.beta, dtype=np.float32)
-    if args.beta_schedule == "parametric":  # at the frames taken before each step
-        b = parametric_beta(step0 + N * np.arange(T), args.total_timesteps, args.beta, args.beta / 100.0,
-                            args.beta_decay_smoothness)
-        return np.repeat(b[:, None], N, axis=1).astype(np.float32)
-    if args.beta_schedule == "adaptive":  # G: each env's intrinsic sum over this rollout
-        return np.repeat(adaptive(r_int.sum(axis=0))[None, :], T, axis=0)
-    return np.repeat(env_betas[None, :], T, axis=0)
-
-
-def combine_rewards(r_ext, r_int, beta, divide_by_one_plus_beta=False):
-    """Eq. 2.25, r = r_ext + beta r_int; optionally divided by (1 + beta) as the thesis's code."""
-    r = r_ext + beta * r_int
-    return r / (1.0 + beta) if divide_by_one_plus_beta else r
-
-
-# [/shared:beta] -----------------------------------------------------------------------------
 
 
 # [shared:ppo_ngu] ---------------------------------------------------------------------------
@@ -397,14 +291,7 @@ def ppo_update(agent, optimizer, args, b, device):
 
 def train(args):
     run_dir, ckpt = open_run(args, resume_keys=("network", "beta_schedule", "episodic_scaling", "count_key"))
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    torch.backends.cudnn.deterministic = args.torch_deterministic
-    if args.torch_threads > 0:
-        torch.set_num_threads(args.torch_threads)
-    torch.distributions.Distribution.set_default_validate_args(False)  # checks cost ~30% of a forward
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    device = seeded_device(args)
 
     envs = make_envs(args, run_dir)
     obs_shape = envs.single_observation_space.shape
@@ -420,10 +307,8 @@ def train(args):
     counter = CountBonus(N, args.episodic_scaling)
     adaptive = AdaptiveBeta(args.beta, N, args.adaptive_window)
     env_betas = ngu_betas(args.beta, N, args.beta_decay_smoothness) if ngu else None
-    # The network sees beta_i / beta in [0, 1], so its input scale does not depend on beta.
-    ngu_input = None
-    if ngu:
-        ngu_input = torch.as_tensor(env_betas / max(args.beta, 1e-12), device=device).unsqueeze(1)
+    # NGU's network sees beta_i / beta in [0, 1], so its input scale does not depend on beta.
+    ngu_input = torch.as_tensor(env_betas / max(args.beta, 1e-12), device=device)[:, None] if ngu else None
 
     run = Run(args, run_dir, ckpt, agent=agent, optimizer=optimizer, counts=counter.counts, adaptive=adaptive)
     global_step, update = run.global_step, run.update
@@ -515,10 +400,10 @@ def train(args):
     def policy(obs):  # evaluation plays the exploitative NGU beta, 0
         return agent(obs, torch.zeros(obs.shape[0], 1, device=device) if ngu else None)[0]
 
-    return run.finish(policy, device, unique_states=len(counter.counts), parameters=agent.parameter_counts())
+    return run.finish(policy, device, unique_states=len(counter.counts), parameters=network_parameters(agent))
 
 
-# ===== Run management (skip on first reading): envs, checks, checkpoints, signals, logging, evaluation
+# ===== Appendix (skip on first reading): envs, the beta schedules, checks, checkpoints, signals, logging
 def check_args(args):
     check_common_args(args)
     if args.beta_decay_smoothness <= 0:
@@ -529,8 +414,45 @@ def check_args(args):
         raise ConfigError("--beta-schedule ngu needs at least 2 envs (one per beta)")
 
 
+# [shared:make_env] --------------------------------------------------------------------------
+# Identical in the chapter 4 scripts (ppo_counts, ppo_rnd, ppo_ride, ppo_icm).
+def make_env(env_id, idx, args, run_dir):
+    def thunk():
+        if args.capture_video and idx == 0:
+            env = gym.make(env_id, render_mode="rgb_array")
+            env = gym.wrappers.RecordVideo(env, os.path.join(run_dir, "videos"), disable_logger=True)
+        else:
+            env = gym.make(env_id)
+        env = ImgObsWrapper(env)  # the 7x7x3 egocentric view as raw integer codes
+        if args.count_key == "grid":
+            env = FullStateKey(env)
+        return gym.wrappers.RecordEpisodeStatistics(env)
+
+    return thunk
+
+
+def make_envs(args, run_dir, num_envs=None, capture_video=None):
+    """gymnasium's SyncVectorEnv in this process: the fastest here once the machine is shared
+    (docs/results.md, throughput)."""
+    env_args = args if capture_video is None else _replace(args, capture_video=capture_video)
+    env_fns = [make_env(args.env_id, i, env_args, run_dir) for i in range(num_envs or args.num_envs)]
+    return gym.vector.SyncVectorEnv(env_fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+
+
+def eval_args(args):
+    return args  # chapter 4 trains on a new level every episode: evaluation needs no change
+
+
+# [/shared:make_env] -------------------------------------------------------------------------
+
+
 # [shared:env_details] -----------------------------------------------------------------------
 # Identical in every MiniGrid script of this repo: the env helpers train calls.
+def env_seeds(seed, num_envs, offset=0):
+    """Env i gets seed + 10000 * i (as the thesis's code); offset moves a resumed run to new levels."""
+    return [seed + 10000 * i + offset for i in range(num_envs)]
+
+
 def state_keys(args, real_next_obs, final_infos, infos):
     """The count key of each env's real s': its 7x7x3 view, or with --count-key grid its full grid
     state (from final_info where the episode ended, not the reset state's)."""
@@ -568,6 +490,69 @@ def _info_of_env(info, i):
 
 
 # [/shared:env_details] ----------------------------------------------------------------------
+
+
+# [shared:beta] ------------------------------------------------------------------------------
+# Identical in ppo_counts, ppo_rnd and ppo_ride (the scripts of the thesis's Table 4.2): beta_t
+# under --beta-schedule (Sec. 4.2.1) and the combined reward r_t (Eq. 2.25).
+def rollout_beta(args, adaptive, env_betas, r_int, step0):
+    """beta_t of every (step, env) of a (T, N) rollout under --beta-schedule."""
+    T, N = r_int.shape
+    if args.beta_schedule == "static":
+        return np.full((T, N), args.beta, dtype=np.float32)
+    if args.beta_schedule == "parametric":  # at the frames taken before each step
+        b = parametric_beta(step0 + N * np.arange(T), args.total_timesteps, args.beta, args.beta / 100.0,
+                            args.beta_decay_smoothness)
+        return np.repeat(b[:, None], N, axis=1).astype(np.float32)
+    if args.beta_schedule == "adaptive":  # G: each env's intrinsic sum over this rollout
+        return np.repeat(adaptive(r_int.sum(axis=0))[None, :], T, axis=0)
+    return np.repeat(env_betas[None, :], T, axis=0)
+
+
+def combine_rewards(r_ext, r_int, beta, divide_by_one_plus_beta=False):
+    """Eq. 2.25, r = r_ext + beta r_int; optionally divided by (1 + beta) as the thesis's code."""
+    r = r_ext + beta * r_int
+    return r / (1.0 + beta) if divide_by_one_plus_beta else r
+
+
+def parametric_beta(t, F, K, A, B):
+    """Eq. 4.7, A + (K - A) / (1 + exp(-16 B (1 - t / F)))^20: a decay from K / (1 + e^(-16 B))^20
+    at t = 0 (0.99 K for B = 0.5) to about A at t = F; B sets how smooth it is."""
+    return A + (K - A) / (1.0 + np.exp(-16.0 * B * (1.0 - np.asarray(t, dtype=np.float64) / F))) ** 20
+
+
+def ngu_betas(beta, num_envs, smoothness):
+    """One fixed beta per env from the Eq. 4.7 curve with F = num_envs; the last env gets 0."""
+    betas = parametric_beta(np.arange(num_envs), num_envs, beta, beta / 100.0, smoothness)
+    betas[-1] = 0.0
+    return betas.astype(np.float32)
+
+
+class AdaptiveBeta:
+    """Eq. 4.8 (window 0: whole history) and Eq. 4.9 (window w: last w rollouts), per env."""
+
+    def __init__(self, beta, num_envs, window=0):
+        self.beta = beta
+        self.window = window
+        self.history = [deque(maxlen=window or None) for _ in range(num_envs)]
+
+    def __call__(self, G):
+        """G: (num_envs,) intrinsic return of the current rollout. Returns beta per env."""
+        out = np.empty(len(G), dtype=np.float32)
+        for i, g in enumerate(G):
+            self.history[i].append(float(g))
+            H = sum(self.history[i]) / len(self.history[i])
+            out[i] = self.beta * (min(g / H, 1.0) if H > 0 else 1.0)
+        return out
+
+    def state_dict(self):
+        return {"window": self.window, "history": [list(h) for h in self.history]}
+
+    def load_state_dict(self, state):
+        self.history = [deque(h, maxlen=self.window or None) for h in state["history"]]
+
+
+# [/shared:beta] -----------------------------------------------------------------------------
 
 
 # [shared:run] -------------------------------------------------------------------------------
@@ -657,6 +642,18 @@ def open_run(args, resume_keys):
     with open(os.path.join(run_dir, "config.json"), "w") as f:
         json.dump(vars(args), f, indent=2)
     return run_dir, ckpt
+
+
+def seeded_device(args):
+    """Seeds python, numpy and torch, sets the torch threads, and returns the device."""
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    if args.torch_threads > 0:
+        torch.set_num_threads(args.torch_threads)
+    torch.distributions.Distribution.set_default_validate_args(False)  # checks cost ~30% of a forward
+    return torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
 
 class Run:
@@ -823,6 +820,14 @@ def evaluate(policy, args, run_dir, device, n_episodes):
     envs.close()
     return {"eval/episodic_return": float(np.mean(returns)), "eval/episodic_length": float(np.mean(lengths)),
             "eval/episodes": len(returns)}
+
+
+def network_parameters(agent, **modules):
+    """Table 4.4's parameter counts: actor and critic (lightweight), actor+critic, then `modules`."""
+    counts = {} if agent.network == "default" else {"actor": parameter_count(agent.actor),
+                                                    "critic": parameter_count(agent.critic)}
+    return {**counts, "actor_critic": parameter_count(agent),
+            **{name: parameter_count(m) for name, m in modules.items()}}
 
 
 def parameter_count(module):

@@ -25,8 +25,8 @@ CC_CC_sh_action_filter (default); a centralized critic is uvfa in Setup 3, centr
 reward 1 at the goal; the episode cap is a truncation (bootstrapped), the goal a terminal.
 
 Usage:  python ppo_hetero_centralized.py   (Setup 3, the thesis's extended map, far fixed start)
-Docs:   docs/hetero_centralized.md. The maps (built from the stock WAD on first use), checks,
-metrics, checkpoints and logging are in the appendix after the "# =====" line.
+Docs:   docs/hetero_centralized.md. The game, its maps (built from the stock WAD on first use),
+running statistics, checks, metrics, checkpoints and logging are in the appendix ("# =====").
 """
 
 import json
@@ -117,155 +117,21 @@ class Args:
     save_images: bool = True  # also save the visitation, value-difference and advantage maps as PNG
 
 
-# Environment ---------------------------------------------------------------------------------------
+# Environment (the game itself, MyWayHome, and its vector envs are in the appendix) ---------------
+# The union action table over buttons [MOVE_FORWARD, TURN_RIGHT, TURN_LEFT, CROUCH or USE].
+# Actions 0-3 are both agents'; action 4 (crouch + forward, or USE) is the skilled agent's.
+ACTIONS = [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 0]]  # forward, right, left, no-op
+SPECIAL = {1: [1, 0, 0, 1], 2: [1, 0, 0, 1], 3: [0, 0, 0, 1]}
+N_UNION = 5
+# Count curiosity's states: the cell of the map an agent is in
 MAP_X0, MAP_Y0, CELL = 160.0, -976.0, 32.0  # x 160..1120, y -976..128 (Setup 3's extended map): 30 x 35 cells
 GRID = (30, 35)
-GOAL_XY = {1: (1040.0, -352.0), 2: (1040.0, -352.0), 3: (1040.0, -466.0)}  # the armour
-
-
-def special_box(setup):
-    return next(box[:4] for box in CORRIDORS[setup] if box[4] != "open")
-
-
-def in_box(x, y, box, margin=0.0):
-    x0, x1, y0, y1 = box
-    return x0 - margin <= x <= x1 + margin and y0 <= y <= y1
 
 
 def cell_of(x, y):
     """The (column, row) of a position in the 30 x 35 grid of 32 x 32-unit cells."""
     column, row = int((x - MAP_X0) // CELL), int((y - MAP_Y0) // CELL)
     return min(max(column, 0), GRID[0] - 1), min(max(row, 0), GRID[1] - 1)
-
-
-# The union action table over buttons [MOVE_FORWARD, TURN_RIGHT, TURN_LEFT, CROUCH or USE].
-# Actions 0-3 are both agents'; action 4 (crouch + forward, or USE) is the skilled agent's.
-ACTIONS = [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 0]]  # forward, right, left, no-op
-SPECIAL = {1: [1, 0, 0, 1], 2: [1, 0, 0, 1], 3: [0, 0, 0, 1]}
-N_UNION = 5
-
-
-def bilinear_matrix(n_out, n_in):
-    """(n_out, n_in) matrix M: M @ v resizes v bilinearly, pixel centres aligned as OpenCV's
-    INTER_LINEAR (source x = (i + 0.5) n_in / n_out - 0.5, clamped to the edges)."""
-    x = np.clip((np.arange(n_out) + 0.5) * n_in / n_out - 0.5, 0, n_in - 1)
-    x0 = np.floor(x).astype(np.int64)
-    x1, w = np.minimum(x0 + 1, n_in - 1), (x - x0).astype(np.float32)
-    m = np.zeros((n_out, n_in), np.float32)
-    np.add.at(m, (np.arange(n_out), x0), 1 - w)
-    np.add.at(m, (np.arange(n_out), x1), w)
-    return m
-
-
-def resize_matrices(size):
-    """rows (size, 120), cols (160, size): rows @ screen @ cols resizes the 120x160 screen to 84x84
-    and then to size x size, bilinearly, as the thesis's code (nearest neighbour drops thin walls)."""
-    return (bilinear_matrix(size, 84) @ bilinear_matrix(84, 120),
-            (bilinear_matrix(size, 84) @ bilinear_matrix(84, 160)).T)
-
-
-class MyWayHome(gym.Env):
-    """One agent in one game. info: x, y (after the step), shortcut (inside the low/door section),
-    special (this step cannot be reproduced by the non-skilled agent: Setups 1, 2 inside the low
-    section; Setup 3 the door started to open)."""
-
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 35 / 4}
-
-    def __init__(self, wad, setup, skilled, frame_skip=4, size=42, render_mode=None):
-        self.setup, self.skilled, self.frame_skip, self.size = setup, skilled, frame_skip, size
-        self.render_mode, self.screen = render_mode, None
-        self.metadata = {**self.metadata, "render_fps": 35 / frame_skip}  # the game runs 35 tics/s
-        self.actions = ACTIONS + ([SPECIAL[setup]] if skilled else [])
-        self.action_space = gym.spaces.Discrete(len(self.actions))
-        self.observation_space = gym.spaces.Box(0.0, 1.0, (size, size), np.float32)
-        self.box = special_box(setup)
-        game = vizdoom.DoomGame()
-        game.set_doom_scenario_path(wad)
-        game.set_doom_map("map01")
-        game.set_screen_resolution(vizdoom.ScreenResolution.RES_160X120)
-        game.set_screen_format(vizdoom.ScreenFormat.GRAY8)
-        game.set_render_hud(False)
-        game.set_window_visible(False)
-        game.set_sound_enabled(False)
-        B = vizdoom.Button
-        skill = B.USE if setup == 3 else B.CROUCH
-        game.set_available_buttons([B.MOVE_FORWARD, B.TURN_RIGHT, B.TURN_LEFT, skill])
-        game.set_available_game_variables([vizdoom.GameVariable.POSITION_X, vizdoom.GameVariable.POSITION_Y])
-        game.set_sectors_info_enabled(setup == 3 and skilled)
-        game.set_living_reward(0.0)
-        game.set_episode_timeout(0)  # the TimeLimit wrapper truncates
-        game.set_mode(vizdoom.Mode.PLAYER)
-        game.add_game_args("+vid_forcesurface 1")
-        game.init()
-        self.game = game
-        self.rows, self.cols = resize_matrices(size)
-        self.last = (np.zeros((size, size), np.float32), 0.0, 0.0, 0.0)
-
-    def _read(self):
-        state = self.game.get_state()
-        if self.render_mode == "rgb_array":
-            self.screen = state.screen_buffer
-        frame = self.rows @ state.screen_buffer.astype(np.float32) @ self.cols / 255.0
-        x, y = state.game_variables[:2]
-        door = 128.0 - state.sectors[-1].floor_height if state.sectors else 0.0  # Setup 3: how far it is open
-        self.last = (frame, float(x), float(y), float(door))
-        return self.last
-
-    def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
-        if seed is not None:
-            self.game.set_seed(int(seed) % (2 ** 31))
-        self.game.new_episode()
-        frame, x, y, _ = self._read()
-        return frame, {"x": x, "y": y, "shortcut": False, "special": False}
-
-    def step(self, action):
-        _, _, _, door_before = self.last
-        reward = self.game.make_action(self.actions[int(action)], self.frame_skip)
-        terminated = self.game.is_episode_finished()
-        if terminated:  # at the goal: no bootstrap; RND sees a blank frame there, as the thesis's code
-            frame, (x, y), door = np.zeros_like(self.last[0]), GOAL_XY[self.setup], self.last[3]
-        else:
-            frame, x, y, door = self._read()
-        shortcut = in_box(x, y, self.box, margin=16.0)
-        special = shortcut if self.setup != 3 else (door > door_before and door_before <= 0.0)
-        info = {"x": x, "y": y, "shortcut": shortcut, "special": bool(special)}
-        return frame, float(reward), terminated, False, info
-
-    def render(self):
-        """The full 160x120 view (what the agent sees before the resize), as RGB."""
-        return None if self.screen is None else np.repeat(self.screen[..., None], 3, axis=-1)
-
-    def close(self):
-        self.game.close()
-
-
-def make_env(wad, setup, skilled, max_steps, frame_skip, video_dir=None):
-    def thunk():
-        env = MyWayHome(wad, setup, skilled, frame_skip, render_mode="rgb_array" if video_dir else None)
-        if video_dir:
-            agent = AGENTS[0 if skilled else 1]
-            env = gym.wrappers.RecordVideo(env, os.path.join(video_dir, agent), name_prefix=agent,
-                                           disable_logger=True)
-        env = gym.wrappers.TimeLimit(env, max_episode_steps=max_steps)
-        return gym.wrappers.FrameStackObservation(env, 4)
-    return thunk
-
-
-def make_agent_envs(args, wad, skilled, run_dir=None):
-    """An agent's games; with --capture-video its game 0 is recorded into run_dir/videos/{agent}."""
-    video_dir = os.path.join(run_dir, "videos") if args.capture_video and run_dir else None
-    fns = [make_env(wad, args.setup, skilled, args.max_episode_steps, args.frame_skip,
-                    video_dir if i == 0 else None) for i in range(args.num_envs_per_agent)]
-    return gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-
-
-def env_info(infos, key, i):
-    """infos[key] of env i, from final_info when env i's episode ended at this step."""
-    fin = infos.get("final_info")
-    if fin is not None and infos.get("_final_info", np.zeros(i + 1, bool))[i]:
-        return fin[key][i]
-    return infos[key][i]
 
 
 # Networks --------------------------------------------------------------------------------------
@@ -372,56 +238,6 @@ def state_values(q, probs):
 
 
 # Curiosity -------------------------------------------------------------------------------------
-class RunningMeanStd:
-    """Running mean and variance over batches (the parallel update of Chan et al.)."""
-
-    def __init__(self, shape=(), epsilon=1e-4):
-        self.mean = np.zeros(shape, dtype=np.float64)
-        self.var = np.ones(shape, dtype=np.float64)
-        self.count = epsilon
-
-    def update(self, x):
-        x = np.asarray(x, dtype=np.float64)
-        batch_mean, batch_var, batch_count = x.mean(axis=0), x.var(axis=0), x.shape[0]
-        delta = batch_mean - self.mean
-        total = self.count + batch_count
-        self.mean = self.mean + delta * batch_count / total
-        m2 = self.var * self.count + batch_var * batch_count + delta ** 2 * self.count * batch_count / total
-        self.var = m2 / total
-        self.count = total
-
-    def state_dict(self):
-        return {"mean": self.mean, "var": self.var, "count": self.count}
-
-    def load_state_dict(self, state):
-        self.mean, self.var, self.count = state["mean"], state["var"], state["count"]
-
-
-class IntrinsicReturnNorm:
-    """Eq. 3.6: r_int / sigma(G_int), G_t = gamma * G_{t-1} + r_t run forward in time per env;
-    sigma is the running std of every G_t seen so far."""
-
-    def __init__(self, num_envs, gamma):
-        self.gamma = gamma
-        self.G = np.zeros(num_envs, dtype=np.float64)
-        self.rms = RunningMeanStd()
-
-    def __call__(self, r_int):
-        G = np.empty(r_int.shape, dtype=np.float64)
-        for t in range(r_int.shape[0]):
-            self.G = self.gamma * self.G + r_int[t]
-            G[t] = self.G
-        self.rms.update(G.reshape(-1))
-        return r_int / np.sqrt(self.rms.var + 1e-8)
-
-    def state_dict(self):
-        return {"G": self.G, "rms": self.rms.state_dict()}
-
-    def load_state_dict(self, state):
-        self.G = state["G"]
-        self.rms.load_state_dict(state["rms"])
-
-
 def count_key(cell_before, action, cell_after, state_action):
     """The counts key: the cell after the step, or (the cell before it, the union action)."""
     return cell_before + (action,) if state_action else cell_after + (0,)
@@ -651,21 +467,7 @@ def ppo_update(actor, actor_opt, critic, critic_opt, b, args, agent_id):
 
 # Training ----------------------------------------------------------------------------------------
 def train(args):
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    if args.torch_threads > 0:
-        torch.set_num_threads(args.torch_threads)
-    torch.distributions.Distribution.set_default_validate_args(False)  # checks cost on every rollout step
-    if args.resume:
-        run_dir = os.path.dirname(args.resume)
-    else:
-        default = f"setup{args.setup}_{args.spawn}__{args.config}__{args.seed}__{int(time.time())}"
-        run_name = args.run_name or default
-        run_dir = os.path.join("runs", run_name)
-        os.makedirs(run_dir, exist_ok=True)
-        with open(os.path.join(run_dir, "config.json"), "w") as f:
-            json.dump(vars(args), f, indent=2)
+    run_dir = open_run(args)
     wad = map_path(args)
     N, T = args.num_envs_per_agent, args.num_steps
     envs = [make_agent_envs(args, wad, skilled=(k == 0), run_dir=run_dir) for k in range(2)]
@@ -691,25 +493,12 @@ def train(args):
     trackers = [AgentTracker(games=N) for _ in AGENTS]  # an episode: an agent's N games (thesis)
     maps = FigureMaps()  # visits, value differences (Fig. 3.1b), advantage dominance (Fig. 3.17)
 
+    saved = {"actors": actors, "critics": critics, "actor_optimizers": actor_opts,
+             "critic_optimizers": critic_opts, "int_norm": int_norm, "trackers": trackers,
+             "counts": counts, "rnd": rnd, "maps": maps}  # what a checkpoint holds
     global_step = update = 0
     if args.resume:
-        ckpt = load_checkpoint(args.resume)
-        global_step, update = ckpt["global_step"], ckpt["update"]
-        saved = ckpt["actors"] + ckpt["critics"] + ckpt["actor_optimizers"] + ckpt["critic_optimizers"]
-        for module, state in zip(actors + critics + actor_opts + critic_opts, saved):
-            module.load_state_dict(state)
-        if counts is not None:
-            counts.views = ckpt["counts"]
-        if rnd is not None:
-            rnd.load_state_dict(ckpt["rnd"])
-        for norm, state in zip(int_norm, ckpt["int_norm"]):
-            norm.load_state_dict(state)
-        for tracker, state in zip(trackers, ckpt["trackers"]):
-            tracker.load_state_dict(state)
-        maps.load_state_dict(ckpt["maps"])
-        random.setstate(ckpt["rng"]["python"])
-        np.random.set_state(ckpt["rng"]["numpy"])
-        torch.set_rng_state(ckpt["rng"]["torch"])
+        global_step, update = restore(load_checkpoint(args.resume), saved)
     run_logger = RunLogger(args, run_dir, update if args.resume else None)
     stop_flag = StopFlag()
 
@@ -730,23 +519,7 @@ def train(args):
     lstm_state = [critics[k].initial_state(N) if critics[k].recurrent else None for k in range(2)]
     ep_len = [np.zeros(N, np.int64) for _ in AGENTS]
     ep_shortcut = [np.zeros(N, bool) for _ in AGENTS]
-    start_step, start_time = global_step, time.time()
-    time_rollout = time_learn = 0.0  # where the wall time goes (summary.json)
-
-    def checkpoint_state():
-        """Everything a resumed run needs; the episodes in flight are not saved (they restart)."""
-        return {"args": vars(args), "update": update, "global_step": global_step,
-                "actors": [a.state_dict() for a in actors],
-                "actor_optimizers": [o.state_dict() for o in actor_opts],
-                "critics": [c.state_dict() for c in critics],
-                "critic_optimizers": [o.state_dict() for o in critic_opts],
-                "counts": counts.views if counts is not None else None,
-                "rnd": rnd.state_dict() if rnd is not None else None,
-                "int_norm": [n.state_dict() for n in int_norm],
-                "trackers": [t.state_dict() for t in trackers],
-                "maps": maps.state_dict(),
-                "rng": {"python": random.getstate(), "numpy": np.random.get_state(),
-                        "torch": torch.get_rng_state()}}
+    clock = {"start_step": global_step, "start": time.time(), "rollout": 0.0, "learn": 0.0}
 
     def done_training():
         eps = min(t.episodes for t in trackers)
@@ -811,7 +584,7 @@ def train(args):
             global_step += N
 
         # Intrinsic rewards (Eq. 3.6), values (Eq. 3.3) and advantages (Eq. 3.2) ----------------
-        time_rollout += time.perf_counter() - tick
+        clock["rollout"] += time.perf_counter() - tick
         tick = time.perf_counter()
         logs = {}
         for k in range(2):
@@ -861,39 +634,214 @@ def train(args):
             names = [f"{AGENTS[k]}/rnd_loss" for k in range(2)] if len(losses) == 2 else ["charts/rnd_loss"]
             logs.update(zip(names, losses))
 
-        time_learn += time.perf_counter() - tick
-        sps = (global_step - start_step) * 2 / max(time.time() - start_time, 1e-9)
+        clock["learn"] += time.perf_counter() - tick
+        sps = (global_step - clock["start_step"]) * 2 / max(time.time() - clock["start"], 1e-9)
         logs.update(tracker_metrics(trackers), **{"charts/SPS": sps})
         run_logger.log(global_step, update, logs)
         run_logger.progress(global_step, sps, trackers)
         if args.save_model and update % args.checkpoint_interval == 0:
-            save_checkpoint(run_dir, checkpoint_state())
+            save_checkpoint(run_dir, checkpoint_state(args, update, global_step, saved))
 
     stopped = stop_flag.stop
     stop_flag.restore()
     for e in envs:
         e.close()
     if args.save_model or stopped:
-        save_checkpoint(run_dir, checkpoint_state())
+        save_checkpoint(run_dir, checkpoint_state(args, update, global_step, saved))
     save_maps(run_dir, maps.arrays(), args.save_images)
-    summary = {
-        "run_dir": run_dir, "setup": args.setup, "spawn": args.spawn, "config": args.config,
-        "seed": args.seed,
-        "critic": args.critic, "curiosity": args.curiosity, "curiosity_type": args.curiosity_type,
-        "curiosity_input": args.curiosity_input, "tree_filter": args.tree_filter,
-        "global_step": global_step, "agent_steps_total": 2 * global_step, "updates": update,
-        "interrupted": stopped, "wall_time_s": time.time() - start_time, "wall_time_rollout_s": time_rollout,
-        "wall_time_learn_s": time_learn,
-        "SPS": 2 * (global_step - start_step) / max(time.time() - start_time, 1e-9),
-        **tracker_summary(trackers),
-    }
-    with open(os.path.join(run_dir, "summary.json"), "w") as f:
-        json.dump(summary, f, indent=2)
+    summary = write_summary(args, run_dir, global_step, update, stopped, clock, trackers)
     run_logger.close(summary)
     return summary
 
 
-# ===== Run management (skip on first reading): maps, checks, metrics, signals, logging, checkpoints
+# ===== Appendix (skip on first reading): the game, maps, running statistics, checks, logging
+# Running statistics: RND's frame standardisation (Eq. 3.7) and Eq. 3.6 -----------------------
+class RunningMeanStd:
+    """Running mean and variance over batches (the parallel update of Chan et al.)."""
+
+    def __init__(self, shape=(), epsilon=1e-4):
+        self.mean = np.zeros(shape, dtype=np.float64)
+        self.var = np.ones(shape, dtype=np.float64)
+        self.count = epsilon
+
+    def update(self, x):
+        x = np.asarray(x, dtype=np.float64)
+        batch_mean, batch_var, batch_count = x.mean(axis=0), x.var(axis=0), x.shape[0]
+        delta = batch_mean - self.mean
+        total = self.count + batch_count
+        self.mean = self.mean + delta * batch_count / total
+        m2 = self.var * self.count + batch_var * batch_count + delta ** 2 * self.count * batch_count / total
+        self.var = m2 / total
+        self.count = total
+
+    def state_dict(self):
+        return {"mean": self.mean, "var": self.var, "count": self.count}
+
+    def load_state_dict(self, state):
+        self.mean, self.var, self.count = state["mean"], state["var"], state["count"]
+
+
+class IntrinsicReturnNorm:
+    """Eq. 3.6: r_int / sigma(G_int), G_t = gamma * G_{t-1} + r_t run forward in time per env;
+    sigma is the running std of every G_t seen so far."""
+
+    def __init__(self, num_envs, gamma):
+        self.gamma = gamma
+        self.G = np.zeros(num_envs, dtype=np.float64)
+        self.rms = RunningMeanStd()
+
+    def __call__(self, r_int):
+        G = np.empty(r_int.shape, dtype=np.float64)
+        for t in range(r_int.shape[0]):
+            self.G = self.gamma * self.G + r_int[t]
+            G[t] = self.G
+        self.rms.update(G.reshape(-1))
+        return r_int / np.sqrt(self.rms.var + 1e-8)
+
+    def state_dict(self):
+        return {"G": self.G, "rms": self.rms.state_dict()}
+
+    def load_state_dict(self, state):
+        self.G = state["G"]
+        self.rms.load_state_dict(state["rms"])
+
+
+# Environment: one agent in one ViZDoom game -----------------------------------------------------
+GOAL_XY = {1: (1040.0, -352.0), 2: (1040.0, -352.0), 3: (1040.0, -466.0)}  # the armour
+
+
+def special_box(setup):
+    return next(box[:4] for box in CORRIDORS[setup] if box[4] != "open")
+
+
+def in_box(x, y, box, margin=0.0):
+    x0, x1, y0, y1 = box
+    return x0 - margin <= x <= x1 + margin and y0 <= y <= y1
+
+
+def bilinear_matrix(n_out, n_in):
+    """(n_out, n_in) matrix M: M @ v resizes v bilinearly, pixel centres aligned as OpenCV's
+    INTER_LINEAR (source x = (i + 0.5) n_in / n_out - 0.5, clamped to the edges)."""
+    x = np.clip((np.arange(n_out) + 0.5) * n_in / n_out - 0.5, 0, n_in - 1)
+    x0 = np.floor(x).astype(np.int64)
+    x1, w = np.minimum(x0 + 1, n_in - 1), (x - x0).astype(np.float32)
+    m = np.zeros((n_out, n_in), np.float32)
+    np.add.at(m, (np.arange(n_out), x0), 1 - w)
+    np.add.at(m, (np.arange(n_out), x1), w)
+    return m
+
+
+def resize_matrices(size):
+    """rows (size, 120), cols (160, size): rows @ screen @ cols resizes the 120x160 screen to 84x84
+    and then to size x size, bilinearly, as the thesis's code (nearest neighbour drops thin walls)."""
+    return (bilinear_matrix(size, 84) @ bilinear_matrix(84, 120),
+            (bilinear_matrix(size, 84) @ bilinear_matrix(84, 160)).T)
+
+
+class MyWayHome(gym.Env):
+    """One agent in one game. info: x, y (after the step), shortcut (inside the low/door section),
+    special (this step cannot be reproduced by the non-skilled agent: Setups 1, 2 inside the low
+    section; Setup 3 the door started to open)."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 35 / 4}
+
+    def __init__(self, wad, setup, skilled, frame_skip=4, size=42, render_mode=None):
+        self.setup, self.skilled, self.frame_skip, self.size = setup, skilled, frame_skip, size
+        self.render_mode, self.screen = render_mode, None
+        self.metadata = {**self.metadata, "render_fps": 35 / frame_skip}  # the game runs 35 tics/s
+        self.actions = ACTIONS + ([SPECIAL[setup]] if skilled else [])
+        self.action_space = gym.spaces.Discrete(len(self.actions))
+        self.observation_space = gym.spaces.Box(0.0, 1.0, (size, size), np.float32)
+        self.box = special_box(setup)
+        game = vizdoom.DoomGame()
+        game.set_doom_scenario_path(wad)
+        game.set_doom_map("map01")
+        game.set_screen_resolution(vizdoom.ScreenResolution.RES_160X120)
+        game.set_screen_format(vizdoom.ScreenFormat.GRAY8)
+        game.set_render_hud(False)
+        game.set_window_visible(False)
+        game.set_sound_enabled(False)
+        B = vizdoom.Button
+        skill = B.USE if setup == 3 else B.CROUCH
+        game.set_available_buttons([B.MOVE_FORWARD, B.TURN_RIGHT, B.TURN_LEFT, skill])
+        game.set_available_game_variables([vizdoom.GameVariable.POSITION_X, vizdoom.GameVariable.POSITION_Y])
+        game.set_sectors_info_enabled(setup == 3 and skilled)
+        game.set_living_reward(0.0)
+        game.set_episode_timeout(0)  # the TimeLimit wrapper truncates
+        game.set_mode(vizdoom.Mode.PLAYER)
+        game.add_game_args("+vid_forcesurface 1")
+        game.init()
+        self.game = game
+        self.rows, self.cols = resize_matrices(size)
+        self.last = (np.zeros((size, size), np.float32), 0.0, 0.0, 0.0)
+
+    def _read(self):
+        state = self.game.get_state()
+        if self.render_mode == "rgb_array":
+            self.screen = state.screen_buffer
+        frame = self.rows @ state.screen_buffer.astype(np.float32) @ self.cols / 255.0
+        x, y = state.game_variables[:2]
+        door = 128.0 - state.sectors[-1].floor_height if state.sectors else 0.0  # Setup 3: how far it is open
+        self.last = (frame, float(x), float(y), float(door))
+        return self.last
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self.game.set_seed(int(seed) % (2 ** 31))
+        self.game.new_episode()
+        frame, x, y, _ = self._read()
+        return frame, {"x": x, "y": y, "shortcut": False, "special": False}
+
+    def step(self, action):
+        _, _, _, door_before = self.last
+        reward = self.game.make_action(self.actions[int(action)], self.frame_skip)
+        terminated = self.game.is_episode_finished()
+        if terminated:  # at the goal: no bootstrap; RND sees a blank frame there, as the thesis's code
+            frame, (x, y), door = np.zeros_like(self.last[0]), GOAL_XY[self.setup], self.last[3]
+        else:
+            frame, x, y, door = self._read()
+        shortcut = in_box(x, y, self.box, margin=16.0)
+        special = shortcut if self.setup != 3 else (door > door_before and door_before <= 0.0)
+        info = {"x": x, "y": y, "shortcut": shortcut, "special": bool(special)}
+        return frame, float(reward), terminated, False, info
+
+    def render(self):
+        """The full 160x120 view (what the agent sees before the resize), as RGB."""
+        return None if self.screen is None else np.repeat(self.screen[..., None], 3, axis=-1)
+
+    def close(self):
+        self.game.close()
+
+
+def make_env(wad, setup, skilled, max_steps, frame_skip, video_dir=None):
+    def thunk():
+        env = MyWayHome(wad, setup, skilled, frame_skip, render_mode="rgb_array" if video_dir else None)
+        if video_dir:
+            agent = AGENTS[0 if skilled else 1]
+            env = gym.wrappers.RecordVideo(env, os.path.join(video_dir, agent), name_prefix=agent,
+                                           disable_logger=True)
+        env = gym.wrappers.TimeLimit(env, max_episode_steps=max_steps)
+        return gym.wrappers.FrameStackObservation(env, 4)
+    return thunk
+
+
+def make_agent_envs(args, wad, skilled, run_dir=None):
+    """An agent's games; with --capture-video its game 0 is recorded into run_dir/videos/{agent}."""
+    video_dir = os.path.join(run_dir, "videos") if args.capture_video and run_dir else None
+    fns = [make_env(wad, args.setup, skilled, args.max_episode_steps, args.frame_skip,
+                    video_dir if i == 0 else None) for i in range(args.num_envs_per_agent)]
+    return gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+
+
+def env_info(infos, key, i):
+    """infos[key] of env i, from final_info when env i's episode ended at this step."""
+    fin = infos.get("final_info")
+    if fin is not None and infos.get("_final_info", np.zeros(i + 1, bool))[i]:
+        return fin[key][i]
+    return infos[key][i]
+
+
 # Maps ----------------------------------------------------------------------------------------
 STOCK_WAD = os.path.join(os.path.dirname(vizdoom.__file__), "scenarios", "my_way_home.wad")
 MAP_VERSION = 2  # in the cached maps' names: a change to the maps must not reuse old files
@@ -1422,6 +1370,72 @@ class RunLogger:
                 if isinstance(v, (int, float)) or v is None:
                     self.wandb.summary[k] = v
             self.wandb.finish()
+
+
+def open_run(args):
+    """Seeds python, numpy and torch and sets the torch threads; returns the run's folder (the
+    checkpoint's with --resume; a new one gets config.json)."""
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    if args.torch_threads > 0:
+        torch.set_num_threads(args.torch_threads)
+    torch.distributions.Distribution.set_default_validate_args(False)  # checks cost on every rollout step
+    if args.resume:
+        return os.path.dirname(args.resume)
+    default = f"setup{args.setup}_{args.spawn}__{args.config}__{args.seed}__{int(time.time())}"
+    run_dir = os.path.join("runs", args.run_name or default)
+    os.makedirs(run_dir, exist_ok=True)
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+        json.dump(vars(args), f, indent=2)
+    return run_dir
+
+
+def checkpoint_state(args, update, global_step, saved):
+    """Everything a resumed run needs; the episodes in flight are not saved (they restart)."""
+    counts, rnd = saved["counts"], saved["rnd"]
+    lists = ("actors", "actor_optimizers", "critics", "critic_optimizers", "int_norm", "trackers")
+    return {"args": vars(args), "update": update, "global_step": global_step,
+            **{name: [x.state_dict() for x in saved[name]] for name in lists},
+            "counts": counts.views if counts is not None else None,
+            "rnd": rnd.state_dict() if rnd is not None else None, "maps": saved["maps"].state_dict(),
+            "rng": {"python": random.getstate(), "numpy": np.random.get_state(),
+                    "torch": torch.get_rng_state()}}
+
+
+def restore(ckpt, saved):
+    """Loads a checkpoint_state into the run's objects and the RNGs; returns (global_step, update)."""
+    for name in ("actors", "critics", "actor_optimizers", "critic_optimizers", "int_norm", "trackers"):
+        for x, state in zip(saved[name], ckpt[name]):
+            x.load_state_dict(state)
+    if saved["counts"] is not None:
+        saved["counts"].views = ckpt["counts"]
+    if saved["rnd"] is not None:
+        saved["rnd"].load_state_dict(ckpt["rnd"])
+    saved["maps"].load_state_dict(ckpt["maps"])
+    random.setstate(ckpt["rng"]["python"])
+    np.random.set_state(ckpt["rng"]["numpy"])
+    torch.set_rng_state(ckpt["rng"]["torch"])
+    return ckpt["global_step"], ckpt["update"]
+
+
+def write_summary(args, run_dir, global_step, update, stopped, clock, trackers):
+    """summary.json: the run, its wall time (and where it went) and the Table 3.3 metrics."""
+    elapsed = time.time() - clock["start"]
+    summary = {
+        "run_dir": run_dir, "setup": args.setup, "spawn": args.spawn, "config": args.config,
+        "seed": args.seed,
+        "critic": args.critic, "curiosity": args.curiosity, "curiosity_type": args.curiosity_type,
+        "curiosity_input": args.curiosity_input, "tree_filter": args.tree_filter,
+        "global_step": global_step, "agent_steps_total": 2 * global_step, "updates": update,
+        "interrupted": stopped, "wall_time_s": elapsed, "wall_time_rollout_s": clock["rollout"],
+        "wall_time_learn_s": clock["learn"],
+        "SPS": 2 * (global_step - clock["start_step"]) / max(elapsed, 1e-9),
+        **tracker_summary(trackers),
+    }
+    with open(os.path.join(run_dir, "summary.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+    return summary
 
 
 def save_checkpoint(run_dir, state):

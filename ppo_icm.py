@@ -18,7 +18,7 @@ their own Adam. One value head, one GAE (Eq. 2.18). --int-reward-norm divides by
 PPO defaults are ppo_counts.py's (the thesis's ch. 4 values but c1).
 
 Usage:  python ppo_icm.py --env MiniGrid-MultiRoom-N7-S4-v0 --episodic-scaling first
-Docs:   docs/icm.md. The appendix: env helpers (state_keys), checks, checkpoints, signals, logging.
+Docs:   docs/icm.md. The appendix: envs, running statistics, checks, checkpoints, signals, logging.
 """
 
 import difflib
@@ -105,11 +105,6 @@ class Args:
 
 # [shared:env] -------------------------------------------------------------------------------
 # Identical in every MiniGrid script of this repo (tests/test_shared_blocks.py checks it).
-def env_seeds(seed, num_envs, offset=0):
-    """Env i gets seed + 10000 * i (as the thesis's code); offset moves a resumed run to new levels."""
-    return [seed + 10000 * i + offset for i in range(num_envs)]
-
-
 def split_autoreset(next_obs, terminated, truncated, infos):
     """gymnasium 1.x SAME_STEP autoreset: the step that ends an episode returns the reset
     observation, and the real last one is infos["final_obs"][i]. Returns (real next obs, per-env
@@ -127,38 +122,6 @@ def split_autoreset(next_obs, terminated, truncated, infos):
 
 
 # [/shared:env] ------------------------------------------------------------------------------
-
-
-# [shared:make_env] --------------------------------------------------------------------------
-# Identical in the chapter 4 scripts (ppo_counts, ppo_rnd, ppo_ride, ppo_icm).
-def make_env(env_id, idx, args, run_dir):
-    def thunk():
-        if args.capture_video and idx == 0:
-            env = gym.make(env_id, render_mode="rgb_array")
-            env = gym.wrappers.RecordVideo(env, os.path.join(run_dir, "videos"), disable_logger=True)
-        else:
-            env = gym.make(env_id)
-        env = ImgObsWrapper(env)  # the 7x7x3 egocentric view as raw integer codes
-        if args.count_key == "grid":
-            env = FullStateKey(env)
-        return gym.wrappers.RecordEpisodeStatistics(env)
-
-    return thunk
-
-
-def make_envs(args, run_dir, num_envs=None, capture_video=None):
-    """gymnasium's SyncVectorEnv in this process: the fastest here once the machine is shared
-    (docs/results.md, throughput)."""
-    env_args = args if capture_video is None else _replace(args, capture_video=capture_video)
-    env_fns = [make_env(args.env_id, i, env_args, run_dir) for i in range(num_envs or args.num_envs)]
-    return gym.vector.SyncVectorEnv(env_fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-
-
-def eval_args(args):
-    return args  # chapter 4 trains on a new level every episode: evaluation needs no change
-
-
-# [/shared:make_env] -------------------------------------------------------------------------
 
 
 # [shared:networks] --------------------------------------------------------------------------
@@ -217,13 +180,6 @@ class Agent(nn.Module):
 
     def get_value(self, obs):
         return self.forward(obs)[1]
-
-    def parameter_counts(self):
-        """Table 4.4's actor, critic (lightweight) and actor+critic parameter counts."""
-        if self.network == "default":
-            return {"actor_critic": parameter_count(self)}
-        return {"actor": parameter_count(self.actor), "critic": parameter_count(self.critic),
-                "actor_critic": parameter_count(self)}
 
     def get_action_and_value(self, obs, action=None):
         logits, value = self.forward(obs)
@@ -304,58 +260,6 @@ def im_step(module, optimizer, loss, max_grad_norm):
     return loss.item()
 
 
-class RunningMeanStd:
-    """Running mean and variance over batches (the parallel update of Chan et al.)."""
-
-    def __init__(self, shape=(), epsilon=1e-4):
-        self.mean = np.zeros(shape, dtype=np.float64)
-        self.var = np.ones(shape, dtype=np.float64)
-        self.count = epsilon
-
-    def update(self, x):
-        x = np.asarray(x, dtype=np.float64)
-        batch_mean, batch_var, batch_count = x.mean(axis=0), x.var(axis=0), x.shape[0]
-        delta = batch_mean - self.mean
-        total = self.count + batch_count
-        self.mean = self.mean + delta * batch_count / total
-        m2 = self.var * self.count + batch_var * batch_count + delta ** 2 * self.count * batch_count / total
-        self.var = m2 / total
-        self.count = total
-
-    def state_dict(self):
-        return {"mean": self.mean, "var": self.var, "count": self.count}
-
-    def load_state_dict(self, state):
-        self.mean, self.var, self.count = state["mean"], state["var"], state["count"]
-
-
-class IntrinsicReturnNorm:
-    """Eq. 3.6: r_int / sigma(G_int). G_int is the discounted intrinsic return run forward in time
-    in each env, G_t = gamma * G_{t-1} + r_t, never reset (the intrinsic stream is not episodic,
-    as in OpenAI's RND); sigma is the running std of every G_t seen so far."""
-
-    def __init__(self, num_envs, gamma):
-        self.gamma = gamma
-        self.G = np.zeros(num_envs, dtype=np.float64)
-        self.rms = RunningMeanStd()
-
-    def __call__(self, r_int):
-        """r_int: (T, N), time first. Returns r_int / sqrt(var(G))."""
-        G = np.empty(r_int.shape, dtype=np.float64)
-        for t in range(r_int.shape[0]):  # forward in time, each env on its own
-            self.G = self.gamma * self.G + r_int[t]
-            G[t] = self.G
-        self.rms.update(G.reshape(-1))
-        return r_int / np.sqrt(self.rms.var + 1e-8)
-
-    def state_dict(self):
-        return {"G": self.G, "rms": self.rms.state_dict()}
-
-    def load_state_dict(self, state):
-        self.G = state["G"]
-        self.rms.load_state_dict(state["rms"])
-
-
 # [/shared:im] -------------------------------------------------------------------------------
 
 
@@ -400,13 +304,6 @@ class Dynamics(nn.Module):
         logits = self.inverse_model(torch.cat([phi, phi_next], dim=1))
         forward_loss = torch.linalg.vector_norm(self.predict(phi, actions) - phi_next, dim=1).mean()
         return forward_loss, nn.functional.cross_entropy(logits, actions)
-
-
-def dynamics_parameters(dynamics):
-    """Table 4.4's embedding, inverse, forward and whole-module (RIDE) parameter counts."""
-    return {"embedding": parameter_count(dynamics.phi), "inverse": parameter_count(dynamics.inverse_model),
-            "forward": parameter_count(dynamics.forward_model),
-            "dynamics": parameter_count(dynamics)}
 
 
 def dynamics_update(dynamics, optimizer, args, obs, next_obs, actions):
@@ -494,14 +391,7 @@ def ppo_update(agent, optimizer, args, b, device):
 def train(args):
     run_dir, ckpt = open_run(args, resume_keys=("network", "im_network", "im_thesis_nets", "episodic_scaling",
                                                 "count_key", "int_reward_norm"))
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    torch.backends.cudnn.deterministic = args.torch_deterministic
-    if args.torch_threads > 0:
-        torch.set_num_threads(args.torch_threads)
-    torch.distributions.Distribution.set_default_validate_args(False)  # checks cost ~30% of a forward
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    device = seeded_device(args)
 
     envs = make_envs(args, run_dir)
     obs_shape = envs.single_observation_space.shape
@@ -615,11 +505,12 @@ def train(args):
         })
     envs.close()
 
-    parameters = {**agent.parameter_counts(), **dynamics_parameters(dynamics)}
+    parameters = network_parameters(agent, embedding=dynamics.phi, inverse=dynamics.inverse_model,
+                                    forward=dynamics.forward_model, dynamics=dynamics)
     return run.finish(lambda obs: agent(obs)[0], device, parameters=parameters)
 
 
-# ===== Run management (skip on first reading): envs, checks, checkpoints, signals, logging, evaluation
+# ===== Appendix (skip on first reading): envs, running statistics, checks, checkpoints, signals, logging
 def check_args(args):
     check_common_args(args)
     for name in ("im_learning_rate", "im_max_grad_norm"):
@@ -632,8 +523,45 @@ def check_args(args):
             raise ConfigError(f"--{name.replace('_', '-')} must not be negative, got {getattr(args, name)}")
 
 
+# [shared:make_env] --------------------------------------------------------------------------
+# Identical in the chapter 4 scripts (ppo_counts, ppo_rnd, ppo_ride, ppo_icm).
+def make_env(env_id, idx, args, run_dir):
+    def thunk():
+        if args.capture_video and idx == 0:
+            env = gym.make(env_id, render_mode="rgb_array")
+            env = gym.wrappers.RecordVideo(env, os.path.join(run_dir, "videos"), disable_logger=True)
+        else:
+            env = gym.make(env_id)
+        env = ImgObsWrapper(env)  # the 7x7x3 egocentric view as raw integer codes
+        if args.count_key == "grid":
+            env = FullStateKey(env)
+        return gym.wrappers.RecordEpisodeStatistics(env)
+
+    return thunk
+
+
+def make_envs(args, run_dir, num_envs=None, capture_video=None):
+    """gymnasium's SyncVectorEnv in this process: the fastest here once the machine is shared
+    (docs/results.md, throughput)."""
+    env_args = args if capture_video is None else _replace(args, capture_video=capture_video)
+    env_fns = [make_env(args.env_id, i, env_args, run_dir) for i in range(num_envs or args.num_envs)]
+    return gym.vector.SyncVectorEnv(env_fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+
+
+def eval_args(args):
+    return args  # chapter 4 trains on a new level every episode: evaluation needs no change
+
+
+# [/shared:make_env] -------------------------------------------------------------------------
+
+
 # [shared:env_details] -----------------------------------------------------------------------
 # Identical in every MiniGrid script of this repo: the env helpers train calls.
+def env_seeds(seed, num_envs, offset=0):
+    """Env i gets seed + 10000 * i (as the thesis's code); offset moves a resumed run to new levels."""
+    return [seed + 10000 * i + offset for i in range(num_envs)]
+
+
 def state_keys(args, real_next_obs, final_infos, infos):
     """The count key of each env's real s': its 7x7x3 view, or with --count-key grid its full grid
     state (from final_info where the episode ended, not the reset state's)."""
@@ -671,6 +599,63 @@ def _info_of_env(info, i):
 
 
 # [/shared:env_details] ----------------------------------------------------------------------
+
+
+# [shared:im_norm] ---------------------------------------------------------------------------
+# Identical in ppo_rnd.py, ppo_ride.py and ppo_icm.py: running statistics and Eq. 3.6.
+class RunningMeanStd:
+    """Running mean and variance over batches (the parallel update of Chan et al.)."""
+
+    def __init__(self, shape=(), epsilon=1e-4):
+        self.mean = np.zeros(shape, dtype=np.float64)
+        self.var = np.ones(shape, dtype=np.float64)
+        self.count = epsilon
+
+    def update(self, x):
+        x = np.asarray(x, dtype=np.float64)
+        batch_mean, batch_var, batch_count = x.mean(axis=0), x.var(axis=0), x.shape[0]
+        delta = batch_mean - self.mean
+        total = self.count + batch_count
+        self.mean = self.mean + delta * batch_count / total
+        m2 = self.var * self.count + batch_var * batch_count + delta ** 2 * self.count * batch_count / total
+        self.var = m2 / total
+        self.count = total
+
+    def state_dict(self):
+        return {"mean": self.mean, "var": self.var, "count": self.count}
+
+    def load_state_dict(self, state):
+        self.mean, self.var, self.count = state["mean"], state["var"], state["count"]
+
+
+class IntrinsicReturnNorm:
+    """Eq. 3.6: r_int / sigma(G_int). G_int is the discounted intrinsic return run forward in time
+    in each env, G_t = gamma * G_{t-1} + r_t, never reset (the intrinsic stream is not episodic,
+    as in OpenAI's RND); sigma is the running std of every G_t seen so far."""
+
+    def __init__(self, num_envs, gamma):
+        self.gamma = gamma
+        self.G = np.zeros(num_envs, dtype=np.float64)
+        self.rms = RunningMeanStd()
+
+    def __call__(self, r_int):
+        """r_int: (T, N), time first. Returns r_int / sqrt(var(G))."""
+        G = np.empty(r_int.shape, dtype=np.float64)
+        for t in range(r_int.shape[0]):  # forward in time, each env on its own
+            self.G = self.gamma * self.G + r_int[t]
+            G[t] = self.G
+        self.rms.update(G.reshape(-1))
+        return r_int / np.sqrt(self.rms.var + 1e-8)
+
+    def state_dict(self):
+        return {"G": self.G, "rms": self.rms.state_dict()}
+
+    def load_state_dict(self, state):
+        self.G = state["G"]
+        self.rms.load_state_dict(state["rms"])
+
+
+# [/shared:im_norm] --------------------------------------------------------------------------
 
 
 # [shared:run] -------------------------------------------------------------------------------
@@ -760,6 +745,18 @@ def open_run(args, resume_keys):
     with open(os.path.join(run_dir, "config.json"), "w") as f:
         json.dump(vars(args), f, indent=2)
     return run_dir, ckpt
+
+
+def seeded_device(args):
+    """Seeds python, numpy and torch, sets the torch threads, and returns the device."""
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    if args.torch_threads > 0:
+        torch.set_num_threads(args.torch_threads)
+    torch.distributions.Distribution.set_default_validate_args(False)  # checks cost ~30% of a forward
+    return torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
 
 class Run:
@@ -926,6 +923,14 @@ def evaluate(policy, args, run_dir, device, n_episodes):
     envs.close()
     return {"eval/episodic_return": float(np.mean(returns)), "eval/episodic_length": float(np.mean(lengths)),
             "eval/episodes": len(returns)}
+
+
+def network_parameters(agent, **modules):
+    """Table 4.4's parameter counts: actor and critic (lightweight), actor+critic, then `modules`."""
+    counts = {} if agent.network == "default" else {"actor": parameter_count(agent.actor),
+                                                    "critic": parameter_count(agent.critic)}
+    return {**counts, "actor_critic": parameter_count(agent),
+            **{name: parameter_count(m) for name, m in modules.items()}}
 
 
 def parameter_count(module):

@@ -22,7 +22,7 @@ as the thesis's and RAPID's code). RAPID's original PPO: --num-envs 1 --num-step
 --num-minibatches 4 --learning-rate 1e-4
 
 Usage:  python ppo_rapid_bebold.py --env MiniGrid-MultiRoom-N7-S8-v0
-Docs:   docs/rapid_bebold.md. The appendix: env helpers (state_keys), checks, checkpoints, signals, logging.
+Docs:   docs/rapid_bebold.md. The appendix: the BC ratio schedule, envs, checks, checkpoints, logging.
 """
 
 import difflib
@@ -93,6 +93,7 @@ class Args:
     num_steps: int = 128  # the number of steps per env in each rollout
     optimal_return: Optional[float] = None  # 100-episode mean that counts as optimal (default: the thesis's)
     num_levels: int = 0  # train on K fixed levels, each reset one of K level seeds (0: a new level each time)
+
     # Run management
     exp_name: str = os.path.basename(__file__)[: -len(".py")]  # the experiment's name (part of the run name)
     run_name: Optional[str] = None  # folder under runs/; default {env_id}__{exp_name}__{seed}__{unix time}
@@ -113,11 +114,6 @@ class Args:
 
 # [shared:env] -------------------------------------------------------------------------------
 # Identical in every MiniGrid script of this repo (tests/test_shared_blocks.py checks it).
-def env_seeds(seed, num_envs, offset=0):
-    """Env i gets seed + 10000 * i (as the thesis's code); offset moves a resumed run to new levels."""
-    return [seed + 10000 * i + offset for i in range(num_envs)]
-
-
 def split_autoreset(next_obs, terminated, truncated, infos):
     """gymnasium 1.x SAME_STEP autoreset: the step that ends an episode returns the reset
     observation, and the real last one is infos["final_obs"][i]. Returns (real next obs, per-env
@@ -135,74 +131,6 @@ def split_autoreset(next_obs, terminated, truncated, infos):
 
 
 # [/shared:env] ------------------------------------------------------------------------------
-
-
-# [shared:levels] ----------------------------------------------------------------------------
-# Identical in the chapter 5 scripts (ppo_bebold, ppo_rapid_bebold): --num-levels K (Fig. 5.10).
-class FixedLevels(gym.Wrapper):
-    """--num-levels K: every reset regenerates one of K fixed levels (thesis Fig. 5.10). A seeded
-    reset (the vector env's first) seeds the draw; each autoreset draws the next level from it."""
-
-    def __init__(self, env, level_seeds):
-        super().__init__(env)
-        self.level_seeds = [int(s) for s in level_seeds]
-        self.draw = np.random.default_rng(0)
-
-    def reset(self, *, seed=None, options=None):
-        if seed is not None:
-            self.draw = np.random.default_rng(seed)
-        level = self.level_seeds[self.draw.integers(len(self.level_seeds))]
-        return self.env.reset(seed=level, options=options)
-
-
-def level_seeds(seed, num_levels):
-    """The K level seeds of a run: drawn from the run's seed, so other seeds get other levels."""
-    return np.random.SeedSequence(seed).generate_state(num_levels).tolist()
-
-
-class LevelId(gym.Wrapper):
-    """Adds info["level"] at every reset: a CRC32 of the initial grid and agent pose, the same for
-    the same level whatever seed produced it (a buffer's diversity of levels is measured with it)."""
-
-    def reset(self, **kwargs):
-        obs, info = self.env.reset(**kwargs)
-        env = self.env.unwrapped
-        pose = np.array([*env.agent_pos, env.agent_dir], dtype=np.uint8).tobytes()
-        info["level"] = zlib.crc32(env.grid.encode().tobytes() + pose)
-        return obs, info
-
-
-def make_env(env_id, idx, args, run_dir):
-    def thunk():
-        if args.capture_video and idx == 0:
-            env = gym.make(env_id, render_mode="rgb_array")
-            env = gym.wrappers.RecordVideo(env, os.path.join(run_dir, "videos"), disable_logger=True)
-        else:
-            env = gym.make(env_id)
-        if args.num_levels > 0:
-            env = FixedLevels(env, level_seeds(args.seed, args.num_levels))
-        env = LevelId(env)
-        env = ImgObsWrapper(env)  # the 7x7x3 egocentric view as raw integer codes
-        if args.count_key == "grid":
-            env = FullStateKey(env)
-        return gym.wrappers.RecordEpisodeStatistics(env)
-
-    return thunk
-
-
-def make_envs(args, run_dir, num_envs=None, capture_video=None):
-    """gymnasium's SyncVectorEnv in this process: the fastest here once the machine is shared
-    (docs/results.md, throughput)."""
-    env_args = args if capture_video is None else _replace(args, capture_video=capture_video)
-    env_fns = [make_env(args.env_id, i, env_args, run_dir) for i in range(num_envs or args.num_envs)]
-    return gym.vector.SyncVectorEnv(env_fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-
-
-def eval_args(args):
-    return _replace(args, num_levels=0)  # evaluation is on new levels
-
-
-# [/shared:levels] ---------------------------------------------------------------------------
 
 
 # [shared:networks] --------------------------------------------------------------------------
@@ -261,13 +189,6 @@ class Agent(nn.Module):
 
     def get_value(self, obs):
         return self.forward(obs)[1]
-
-    def parameter_counts(self):
-        """Table 4.4's actor, critic (lightweight) and actor+critic parameter counts."""
-        if self.network == "default":
-            return {"actor_critic": parameter_count(self)}
-        return {"actor": parameter_count(self.actor), "critic": parameter_count(self.critic),
-                "actor_critic": parameter_count(self)}
 
     def get_action_and_value(self, obs, action=None):
         logits, value = self.forward(obs)
@@ -393,70 +314,15 @@ class RankingBuffer:
         alive = set(np.unique(self.row_episode).tolist())
         self.episodes = {e: ep for e, ep in self.episodes.items() if e in alive}
 
-    def diagnostics(self, level_index=None):
-        """Mean weighted score parts over the buffer's transitions (Fig. 5.6) and its level mix."""
-        if len(self) == 0:
-            return {}
-        parts = self.episode_score_parts()
-        per_row = np.array([parts[e] for e in self.row_episode]) * self.w
-        levels = np.array([self.episodes[e]["level"] for e in self.row_episode])
-        uniq, n = np.unique(levels, return_counts=True)
-        out = {"rapid/w0_S_ext": float(per_row[:, 0].mean()), "rapid/w1_S_local": float(per_row[:, 1].mean()),
-               "rapid/w2_S_global": float(per_row[:, 2].mean()), "rapid/buffer_size": len(self),
-               "rapid/buffer_episodes": len(self.episodes), "rapid/levels": len(uniq),
-               "rapid/top_level_share": float(n.max() / len(self))}
-        if level_index is not None:
-            share = dict(zip(uniq.tolist(), (n / len(self)).tolist()))
-            for h, j in level_index.items():
-                out[f"rapid/level_share/{j}"] = share.get(h, 0.0)
-        return out
-
     def sample(self, batch_size):
         idx = np.random.randint(len(self), size=batch_size)
         return self.obs[idx], self.actions[idx]
 
-    def state_dict(self):
-        return {k: getattr(self, k) for k in ("ids", "counts", "obs", "actions", "row_episode", "episodes",
-                                              "next_episode")}
+    def state_dict(self):  # nothing is staged then: rank() runs before every checkpoint
+        return {k: v for k, v in vars(self).items() if k != "staged"}
 
     def load_state_dict(self, state):
-        for k, v in state.items():
-            setattr(self, k, v)
-        self.staged = []
-
-
-class BCSchedule:
-    """How many off-policy updates follow a PPO update: one per finished episode (`episode`,
-    RAPID), or b per a PPO updates for --bc-ratio a:b (`ratio`), carried over as a fraction."""
-
-    def __init__(self, schedule, ratio="1:1"):
-        self.schedule = schedule
-        a, b = parse_ratio(ratio)
-        self.per_update = b / a
-        self.credit = 0.0
-
-    def __call__(self, finished_episodes):
-        if self.schedule == "episode":
-            return finished_episodes
-        self.credit += self.per_update
-        n = int(self.credit + 1e-9)
-        self.credit -= n
-        return n
-
-    def state_dict(self):
-        return {"credit": self.credit}
-
-    def load_state_dict(self, state):
-        self.credit = state["credit"]
-
-
-def parse_ratio(text):
-    """'4:1' -> (4, 1): on-policy:off-policy updates."""
-    parts = text.split(":")
-    if len(parts) != 2 or not all(p.strip().isdigit() and int(p) > 0 for p in parts):
-        raise ConfigError(f"--bc-ratio must look like 4:1 (positive on-policy:off-policy integers), "
-                          f"got '{text}'")
-    return int(parts[0]), int(parts[1])
+        self.__dict__.update(state, staged=[])
 
 
 def bc_update(agent, optimizer, buffer, batch_size, max_grad_norm, device):
@@ -471,18 +337,6 @@ def bc_update(agent, optimizer, buffer, batch_size, max_grad_norm, device):
     norm = nn.utils.clip_grad_norm_(agent.parameters(), limit)
     optimizer.step()
     return loss.item(), norm.item()
-
-
-def level_hashes(args):
-    """{level hash: j} for the K level seeds of --num-levels K (thesis Fig. 5.10)."""
-    env = LevelId(gym.make(args.env_id))
-    out = {}
-    for j, s in enumerate(level_seeds(args.seed, args.num_levels)):
-        out.setdefault(env.reset(seed=s)[1]["level"], j)
-    env.close()
-    return out
-
-
 
 
 # [shared:ppo] -------------------------------------------------------------------------------
@@ -550,14 +404,7 @@ def ppo_update(agent, optimizer, args, b, device):
 
 def train(args):
     run_dir, ckpt = open_run(args, resume_keys=("network", "im", "count_key", "num_levels", "buffer_size"))
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    torch.backends.cudnn.deterministic = args.torch_deterministic
-    if args.torch_threads > 0:
-        torch.set_num_threads(args.torch_threads)
-    torch.distributions.Distribution.set_default_validate_args(False)  # checks cost ~30% of a forward
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    device = seeded_device(args)
 
     envs = make_envs(args, run_dir)
     obs_shape = envs.single_observation_space.shape
@@ -589,22 +436,21 @@ def train(args):
     trunc_value_buf = np.zeros((T, N), dtype=np.float32)  # V(real last obs) of truncated steps
     # The episode each env is in: its transitions (for the buffer), level and returns.
     ep_obs, ep_actions = [[] for _ in range(N)], [[] for _ in range(N)]
-    ep_level = np.zeros(N, dtype=np.int64)
-    ep_ext, ep_gext, ep_gint, ep_discount = (np.zeros(N) for _ in range(4))
+    ep_level, ep_ext = np.zeros(N, dtype=np.int64), np.zeros(N)
+    discounted = DiscountedReturns(N, args.gamma)  # logging only (appendix)
 
     # A resumed run starts new episodes on new levels (episodes in flight are not saved).
     next_obs, infos = envs.reset(seed=env_seeds(args.seed, N, offset=7919 * update))  # 7919: a prime
     ep_level[:] = infos["level"]
-    ep_discount[:] = 1.0
     if bonus is not None:  # BeBold counts the first state of every episode (s_t of its first step)
-        for i in range(N):
-            bonus.start(i, infos["state_key"][i] if args.count_key == "grid" else next_obs[i].tobytes())
+        for i, key in enumerate(state_keys(args, next_obs, [None] * N, infos)):
+            bonus.start(i, key)
     while update < num_updates and not run.stop:
         update += 1
         if args.anneal_lr:
             optimizer.param_groups[0]["lr"] = (1.0 - (update - 1.0) / num_updates) * args.learning_rate
         trunc_value_buf[:] = 0.0
-        finished, g_ext, g_int = 0, [], []
+        finished = 0
 
         # Rollout --------------------------------------------------------------------------------
         for step in range(T):
@@ -625,10 +471,7 @@ def train(args):
             # BeBold (or counts): from s to the real s'; an ended episode starts from its reset state
             if bonus is not None:
                 keys = state_keys(args, real_next_obs, final_infos, infos)
-                if args.count_key == "grid":
-                    reset_keys = infos["state_key"]
-                else:
-                    reset_keys = [o.tobytes() if d else None for o, d in zip(next_obs, done)]
+                reset_keys = state_keys(args, next_obs, [None] * N, infos)  # where done: the new s_0
                 r_int_buf[step] = bonus(keys, done, reset_keys)
 
             trunc_only = np.logical_and(truncated, np.logical_not(terminated))
@@ -640,20 +483,14 @@ def train(args):
 
             # RAPID: each episode's (o_t, a_t), the observation the action was taken in, and returns
             ep_ext += reward
-            ep_gext += ep_discount * reward
-            ep_gint += ep_discount * r_int_buf[step]
-            ep_discount *= args.gamma
+            discounted.step(reward, r_int_buf[step], done)
             for i in range(N):
                 ep_obs[i].append(obs_t[i])
                 ep_actions[i].append(actions_buf[step, i])
             for i in np.flatnonzero(done):
                 buffer.add(ep_obs[i], ep_actions[i], ep_ext[i], ep_level[i])
                 finished += 1
-                g_ext.append(ep_gext[i])
-                g_int.append(ep_gint[i])
-                ep_obs[i], ep_actions[i] = [], []
-                ep_ext[i] = ep_gext[i] = ep_gint[i] = 0.0
-                ep_discount[i] = 1.0
+                ep_obs[i], ep_actions[i], ep_ext[i] = [], [], 0.0
                 ep_level[i] = infos["level"][i]
             run.episodes_ended(final_infos, global_step)
 
@@ -691,8 +528,7 @@ def train(args):
             "charts/extrinsic_reward": float(r_ext_buf.mean()),
             "charts/beta": args.beta,
             "charts/unique_states": len(bonus.counts) if bonus is not None else 0,
-            "charts/discounted_return_ext": float(np.mean(g_ext)) if g_ext else float("nan"),
-            "charts/discounted_return_int": float(np.mean(g_int)) if g_int else float("nan"),
+            **discounted.metrics(),
             **stats,
             "losses/explained_variance": explained_variance(values_buf.reshape(-1), returns.reshape(-1)),
             "losses/bc_loss": float(np.mean(bc_losses)) if bc_losses else float("nan"),
@@ -700,16 +536,16 @@ def train(args):
             "rapid/offpolicy_updates": offpolicy,
             "rapid/bc_steps": len(bc_losses),
             "rapid/xi": totals["offpolicy"] / update,
-            **buffer.diagnostics(level_index),
+            **buffer_diagnostics(buffer, level_index),
         })
     envs.close()
 
     unique_states = len(bonus.counts) if bonus is not None else 0
     return run.finish(lambda obs: agent(obs)[0], device, unique_states=unique_states, buffer_size=len(buffer),
-                      xi=totals["offpolicy"] / max(run.update, 1), parameters=agent.parameter_counts())
+                      xi=totals["offpolicy"] / max(run.update, 1), parameters=network_parameters(agent))
 
 
-# ===== Run management (skip on first reading): envs, checks, checkpoints, signals, logging, evaluation
+# ===== Appendix (skip on first reading): the BC ratio schedule, buffer diagnostics, envs, checks, logging
 def check_args(args):
     check_common_args(args)
     if args.num_levels < 0:
@@ -726,8 +562,171 @@ def check_args(args):
     parse_ratio(args.bc_ratio)
 
 
+class BCSchedule:
+    """How many off-policy updates follow a PPO update: one per finished episode (`episode`,
+    RAPID), or b per a PPO updates for --bc-ratio a:b (`ratio`), carried over as a fraction."""
+
+    def __init__(self, schedule, ratio="1:1"):
+        self.schedule = schedule
+        a, b = parse_ratio(ratio)
+        self.per_update = b / a
+        self.credit = 0.0
+
+    def __call__(self, finished_episodes):
+        if self.schedule == "episode":
+            return finished_episodes
+        self.credit += self.per_update
+        n = int(self.credit + 1e-9)
+        self.credit -= n
+        return n
+
+    def state_dict(self):
+        return {"credit": self.credit}
+
+    def load_state_dict(self, state):
+        self.credit = state["credit"]
+
+
+def parse_ratio(text):
+    """'4:1' -> (4, 1): on-policy:off-policy updates."""
+    parts = text.split(":")
+    if len(parts) != 2 or not all(p.strip().isdigit() and int(p) > 0 for p in parts):
+        raise ConfigError(f"--bc-ratio must look like 4:1 (positive on-policy:off-policy integers), "
+                          f"got '{text}'")
+    return int(parts[0]), int(parts[1])
+
+
+def level_hashes(args):
+    """{level hash: j} for the K level seeds of --num-levels K (thesis Fig. 5.10)."""
+    env = LevelId(gym.make(args.env_id))
+    out = {}
+    for j, s in enumerate(level_seeds(args.seed, args.num_levels)):
+        out.setdefault(env.reset(seed=s)[1]["level"], j)
+    env.close()
+    return out
+
+
+def buffer_diagnostics(buffer, level_index=None):
+    """The buffer's mean weighted score parts over its transitions (Fig. 5.6) and its level mix."""
+    if len(buffer) == 0:
+        return {}
+    parts = buffer.episode_score_parts()
+    per_row = np.array([parts[e] for e in buffer.row_episode]) * buffer.w
+    levels = np.array([buffer.episodes[e]["level"] for e in buffer.row_episode])
+    uniq, n = np.unique(levels, return_counts=True)
+    out = {"rapid/w0_S_ext": float(per_row[:, 0].mean()), "rapid/w1_S_local": float(per_row[:, 1].mean()),
+           "rapid/w2_S_global": float(per_row[:, 2].mean()), "rapid/buffer_size": len(buffer),
+           "rapid/buffer_episodes": len(buffer.episodes), "rapid/levels": len(uniq),
+           "rapid/top_level_share": float(n.max() / len(buffer))}
+    if level_index is not None:
+        share = dict(zip(uniq.tolist(), (n / len(buffer)).tolist()))
+        for h, j in level_index.items():
+            out[f"rapid/level_share/{j}"] = share.get(h, 0.0)
+    return out
+
+
+class DiscountedReturns:
+    """Each env's discounted extrinsic and intrinsic return of its episode, from the episode's first
+    step; logged as the mean over the episodes that ended in the rollout (charts/discounted_return_*)."""
+
+    def __init__(self, num_envs, gamma):
+        self.gamma = gamma
+        self.ext, self.int, self.discount = np.zeros(num_envs), np.zeros(num_envs), np.ones(num_envs)
+        self.ended = {"ext": [], "int": []}
+
+    def step(self, r_ext, r_int, done):
+        self.ext += self.discount * r_ext
+        self.int += self.discount * r_int
+        self.discount *= self.gamma
+        for i in np.flatnonzero(done):
+            self.ended["ext"].append(self.ext[i])
+            self.ended["int"].append(self.int[i])
+            self.ext[i] = self.int[i] = 0.0
+            self.discount[i] = 1.0
+
+    def metrics(self):
+        """The means over the episodes that ended since the last call."""
+        out = {f"charts/discounted_return_{k}": float(np.mean(v)) if v else float("nan")
+               for k, v in self.ended.items()}
+        self.ended = {"ext": [], "int": []}
+        return out
+
+
+# [shared:levels] ----------------------------------------------------------------------------
+# Identical in the chapter 5 scripts (ppo_bebold, ppo_rapid_bebold): --num-levels K (Fig. 5.10).
+class FixedLevels(gym.Wrapper):
+    """--num-levels K: every reset regenerates one of K fixed levels (thesis Fig. 5.10). A seeded
+    reset (the vector env's first) seeds the draw; each autoreset draws the next level from it."""
+
+    def __init__(self, env, level_seeds):
+        super().__init__(env)
+        self.level_seeds = [int(s) for s in level_seeds]
+        self.draw = np.random.default_rng(0)
+
+    def reset(self, *, seed=None, options=None):
+        if seed is not None:
+            self.draw = np.random.default_rng(seed)
+        level = self.level_seeds[self.draw.integers(len(self.level_seeds))]
+        return self.env.reset(seed=level, options=options)
+
+
+def level_seeds(seed, num_levels):
+    """The K level seeds of a run: drawn from the run's seed, so other seeds get other levels."""
+    return np.random.SeedSequence(seed).generate_state(num_levels).tolist()
+
+
+class LevelId(gym.Wrapper):
+    """Adds info["level"] at every reset: a CRC32 of the initial grid and agent pose, the same for
+    the same level whatever seed produced it (a buffer's diversity of levels is measured with it)."""
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        env = self.env.unwrapped
+        pose = np.array([*env.agent_pos, env.agent_dir], dtype=np.uint8).tobytes()
+        info["level"] = zlib.crc32(env.grid.encode().tobytes() + pose)
+        return obs, info
+
+
+def make_env(env_id, idx, args, run_dir):
+    def thunk():
+        if args.capture_video and idx == 0:
+            env = gym.make(env_id, render_mode="rgb_array")
+            env = gym.wrappers.RecordVideo(env, os.path.join(run_dir, "videos"), disable_logger=True)
+        else:
+            env = gym.make(env_id)
+        if args.num_levels > 0:
+            env = FixedLevels(env, level_seeds(args.seed, args.num_levels))
+        env = LevelId(env)
+        env = ImgObsWrapper(env)  # the 7x7x3 egocentric view as raw integer codes
+        if args.count_key == "grid":
+            env = FullStateKey(env)
+        return gym.wrappers.RecordEpisodeStatistics(env)
+
+    return thunk
+
+
+def make_envs(args, run_dir, num_envs=None, capture_video=None):
+    """gymnasium's SyncVectorEnv in this process: the fastest here once the machine is shared
+    (docs/results.md, throughput)."""
+    env_args = args if capture_video is None else _replace(args, capture_video=capture_video)
+    env_fns = [make_env(args.env_id, i, env_args, run_dir) for i in range(num_envs or args.num_envs)]
+    return gym.vector.SyncVectorEnv(env_fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+
+
+def eval_args(args):
+    return _replace(args, num_levels=0)  # evaluation is on new levels
+
+
+# [/shared:levels] ---------------------------------------------------------------------------
+
+
 # [shared:env_details] -----------------------------------------------------------------------
 # Identical in every MiniGrid script of this repo: the env helpers train calls.
+def env_seeds(seed, num_envs, offset=0):
+    """Env i gets seed + 10000 * i (as the thesis's code); offset moves a resumed run to new levels."""
+    return [seed + 10000 * i + offset for i in range(num_envs)]
+
+
 def state_keys(args, real_next_obs, final_infos, infos):
     """The count key of each env's real s': its 7x7x3 view, or with --count-key grid its full grid
     state (from final_info where the episode ended, not the reset state's)."""
@@ -854,6 +853,18 @@ def open_run(args, resume_keys):
     with open(os.path.join(run_dir, "config.json"), "w") as f:
         json.dump(vars(args), f, indent=2)
     return run_dir, ckpt
+
+
+def seeded_device(args):
+    """Seeds python, numpy and torch, sets the torch threads, and returns the device."""
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    if args.torch_threads > 0:
+        torch.set_num_threads(args.torch_threads)
+    torch.distributions.Distribution.set_default_validate_args(False)  # checks cost ~30% of a forward
+    return torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
 
 class Run:
@@ -1020,6 +1031,14 @@ def evaluate(policy, args, run_dir, device, n_episodes):
     envs.close()
     return {"eval/episodic_return": float(np.mean(returns)), "eval/episodic_length": float(np.mean(lengths)),
             "eval/episodes": len(returns)}
+
+
+def network_parameters(agent, **modules):
+    """Table 4.4's parameter counts: actor and critic (lightweight), actor+critic, then `modules`."""
+    counts = {} if agent.network == "default" else {"actor": parameter_count(agent.actor),
+                                                    "critic": parameter_count(agent.critic)}
+    return {**counts, "actor_critic": parameter_count(agent),
+            **{name: parameter_count(m) for name, m in modules.items()}}
 
 
 def parameter_count(module):

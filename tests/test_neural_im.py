@@ -306,17 +306,17 @@ def test_ride_and_icm_can_normalise_the_bonus_by_the_intrinsic_return(module):
 def test_every_parameter_count_of_table_4_4():
     """Thesis Table 4.4 (lightweight / default): the networks the scripts build, counted."""
     n = pride.parameter_count
-    assert pride.Agent(OBS_SHAPE, 7, "lightweight").parameter_counts() == {
+    assert pride.network_parameters(pride.Agent(OBS_SHAPE, 7, "lightweight")) == {
         "actor": 14_087, "critic": 13_697, "actor_critic": 27_784}
-    assert pride.Agent(OBS_SHAPE, 7, "default").parameter_counts() == {"actor_critic": 29_896}
-    assert picm.Agent(OBS_SHAPE, 7, "lightweight").parameter_counts()["actor_critic"] == 27_784
+    assert pride.network_parameters(pride.Agent(OBS_SHAPE, 7, "default")) == {"actor_critic": 29_896}
+    assert picm.network_parameters(picm.Agent(OBS_SHAPE, 7, "lightweight"))["actor_critic"] == 27_784
     for net, embedding, rnd, inverse, forward, ride in (("lightweight", 13_632, 27_264, 12_871, 12_928, 39_431),
                                                         ("default", 19_392, 38_784, 18_439, 18_464, 56_295)):
         model = prnd.RND(OBS_SHAPE, net, obs_norm=True)
         assert (n(model.predictor), n(model.target), n(model)) == (embedding, embedding, rnd)
         for module in (pride, picm):  # ICM under RIDE's conditions: the same dynamics
-            assert module.dynamics_parameters(module.Dynamics(OBS_SHAPE, 7, net)) == {
-                "embedding": embedding, "inverse": inverse, "forward": forward, "dynamics": ride}
+            d = module.Dynamics(OBS_SHAPE, 7, net)
+            assert (n(d.phi), n(d.inverse_model), n(d.forward_model), n(d)) == (embedding, inverse, forward, ride)
 
 
 @pytest.mark.parametrize("module, expected", [

@@ -61,7 +61,7 @@ def test_diagnostics_are_the_mean_weighted_scores_and_level_shares():
     buf.add(obs(1, 2), [0, 0], ext_return=1.0, level=111)
     buf.add(obs(3, 3, 3, 4), [0, 0, 0, 0], ext_return=0.0, level=222)
     buf.rank()
-    d = buf.diagnostics({111: 0, 222: 1, 333: 2})
+    d = pr.buffer_diagnostics(buf, {111: 0, 222: 1, 333: 2})
     assert d["rapid/w0_S_ext"] == pytest.approx((2 * 1.0 + 4 * 0.0) / 6)
     assert d["rapid/w1_S_local"] == pytest.approx(0.1 * (2 * 1.0 + 4 * 0.5) / 6)
     g2 = (3 / math.sqrt(3) + 1) / 4

@@ -15,9 +15,9 @@ MINIGRID_SCRIPTS = [s for s in SCRIPTS if "hetero" not in os.path.basename(s)]
 # envs, the NGU beta (only where a thesis experiment runs it), the neural IM parts, chapter 5's levels.
 FAMILY_BLOCKS = {
     "ppo_counts.py": {"make_env", "agent_ngu", "beta", "ppo_ngu"},
-    "ppo_rnd.py": {"make_env", "agent_ngu", "beta", "ppo_ngu", "im"},
-    "ppo_ride.py": {"make_env", "agent_ngu", "beta", "ppo_ngu", "im", "dynamics"},
-    "ppo_icm.py": {"make_env", "agent", "ppo", "im", "dynamics"},
+    "ppo_rnd.py": {"make_env", "agent_ngu", "beta", "ppo_ngu", "im", "im_norm"},
+    "ppo_ride.py": {"make_env", "agent_ngu", "beta", "ppo_ngu", "im", "im_norm", "dynamics"},
+    "ppo_icm.py": {"make_env", "agent", "ppo", "im", "im_norm", "dynamics"},
     "ppo_bebold.py": {"levels", "agent", "ppo"},
     "ppo_rapid_bebold.py": {"levels", "agent", "ppo"},
 }
@@ -81,3 +81,29 @@ def test_scripts_import_no_repo_module():
 def test_no_line_over_110_characters(path):
     long = [i for i, line in enumerate(open(path), 1) if len(line.rstrip("\n")) > 110]
     assert not long, f"{os.path.basename(path)}: lines {long} are over 110 characters"
+
+
+# One layout for every script: what a reader must read sits above a single appendix fence (a line
+# starting "# =====") within a budget of lines, the method starts in the first 45% of the file,
+# train is above the fence, and the run management (checks, checkpoints) below it.
+LAYOUT = {  # script: (the method's first line, most lines above the fence)
+    "ppo_counts.py": ("class CountBonus", 450), "ppo_bebold.py": ("class BeBoldBonus", 450),
+    "ppo_rnd.py": ("class RND(", 550), "ppo_ride.py": ("def ride_bonus", 550),
+    "ppo_icm.py": ("def icm_bonus", 550), "ppo_rapid_bebold.py": ("class RankingBuffer", 550),
+    "ppo_hetero_centralized.py": ("class Critic", 700),
+}
+
+
+@pytest.mark.parametrize("name", sorted(LAYOUT))
+def test_layout_fence_budget_and_method_position(name):
+    lines = open(os.path.join(ROOT, name)).read().splitlines()
+    fences = [i for i, line in enumerate(lines) if line.startswith("# =====")]
+    assert len(fences) == 1, f"{name}: {len(fences)} lines start with '# =====', not one"
+    fence, (method, budget) = fences[0], LAYOUT[name]
+    assert fence <= budget, f"{name}: {fence} lines above the appendix fence, the budget is {budget}"
+    first = lambda prefix: next(i for i, line in enumerate(lines) if line.startswith(prefix))
+    assert first(method) < 0.45 * len(lines), f"{name}: {method} starts at line {first(method) + 1}"
+    assert first("def train(") < fence
+    for run_management in ("def check_args(" if "hetero" not in name else "def resolve_args(",
+                           "def save_checkpoint(", "def load_checkpoint("):
+        assert first(run_management) > fence, f"{name}: {run_management} is above the fence"
