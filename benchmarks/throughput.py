@@ -9,6 +9,7 @@ plus raw env stepping (the scripts' SyncVectorEnv, 16 envs, random actions) for 
     python benchmarks/throughput.py                         # ppo_counts, 3 repeats of ~200k frames
     python benchmarks/throughput.py --scripts ppo_counts ppo_bebold --repeats 1
     python benchmarks/throughput.py --quick                 # one short repeat (a smoke check)
+    python benchmarks/throughput.py --profile               # where one run's time goes, per frame
 
 Training runs the script with its defaults as a subprocess and reads its summary.json (SPS over
 the training loop). The machine is noisy: repeats alternate between the measurements and
@@ -69,6 +70,63 @@ def train_sps(script, env_id, frames, copies=1, pin=False):
         return sps
 
 
+def profile(script, env_id, frames):
+    """Wall time per frame of the parts of one training run in this process (timers wrapped around
+    the env step, the PPO update, and in the rollout the network's forward, the action distribution
+    and the autoreset/key helpers); the rest is the loop's own bookkeeping and the method's bonus."""
+    import gymnasium as gym
+    import torch
+
+    sys.path.insert(0, ROOT)
+    mod = __import__(script)
+    spent, inside = {}, {"update": False}
+
+    def timed(owner, name, key):
+        f = getattr(owner, name)
+
+        def wrapper(*a, **k):
+            start = time.perf_counter()
+            if key == "PPO update":
+                inside["update"] = True
+            try:
+                return f(*a, **k)
+            finally:
+                part = None if inside["update"] and key != "PPO update" else key  # the update's own: in it
+                if key == "PPO update":
+                    inside["update"] = False
+                if part is not None:
+                    spent[part] = spent.get(part, 0.0) + time.perf_counter() - start
+        setattr(owner, name, wrapper)
+        return owner, name, f
+
+    dist = torch.distributions.Categorical
+    patches = [timed(gym.vector.SyncVectorEnv, "step", "env step (SyncVectorEnv)"),
+               timed(mod, "ppo_update", "PPO update"), timed(mod.Agent, "forward", "network forward, rollout"),
+               timed(dist, "__init__", "Categorical, rollout"), timed(dist, "sample", "Categorical, rollout"),
+               timed(dist, "log_prob", "Categorical, rollout"), timed(mod, "split_autoreset", "autoreset, state keys"),
+               timed(mod, "state_keys", "autoreset, state keys"), timed(mod, "compute_gae", "GAE")]
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            cwd = os.getcwd()
+            os.chdir(tmp)
+            try:
+                summary = mod.main(["--env-id", env_id, "--total-timesteps", str(frames), "--run-name", "profile",
+                                    "--progress-interval", "1e9"])
+            finally:
+                os.chdir(cwd)
+    finally:
+        for owner, name, f in patches:
+            setattr(owner, name, f)
+    n = summary["global_step"]
+    total = n / summary["SPS"]
+    spent["rest of the loop"] = total - sum(spent.values())
+    print(f"{script}, {env_id}, {n:,} frames, {summary['SPS']:,.0f} SPS (timers on)")
+    print(f"{'part':28s} {'ms/frame':>9s} {'share':>6s}")
+    for part, s in sorted(spent.items(), key=lambda kv: -kv[1]):
+        print(f"{part:28s} {1e3 * s / n:9.4f} {s / total:6.1%}")
+    return {part: 1e3 * s / n for part, s in spent.items()}
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env-id", default="MiniGrid-MultiRoom-N7-S4-v0")
@@ -76,9 +134,12 @@ def main(argv=None):
     p.add_argument("--frames", type=int, default=204_800)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--quick", action="store_true", help="one repeat of 20,480 frames")
+    p.add_argument("--profile", action="store_true", help="where the time of one run of the first script goes")
     a = p.parse_args(argv)
     if a.quick:
         a.frames, a.repeats = 20_480, 1
+    if a.profile:
+        return profile(a.scripts[0], a.env_id, a.frames)
     can_pin = shutil.which("taskset") is not None
     results = {}
     for _ in range(a.repeats):

@@ -43,3 +43,19 @@ def test_hetero_throughput_quick(tmp_path):
         m["train (defaults), one busy process beside it"] / m["train (defaults)"])
     assert re.search(r"ratios: train / raw [\d.]+, shared / idle [\d.]+", out.stdout), out.stdout
     assert "bound" not in out.stdout
+
+
+def test_throughput_profile_splits_a_run_into_disjoint_parts(capsys):
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import throughput
+
+    parts = throughput.profile("ppo_counts", "MiniGrid-Empty-5x5-v0", 4096)
+    assert set(parts) == {"env step (SyncVectorEnv)", "PPO update", "network forward, rollout",
+                          "Categorical, rollout", "autoreset, state keys", "GAE", "rest of the loop"}
+    assert all(v > 0 for k, v in parts.items() if k != "rest of the loop")
+    # the parts do not overlap (the update's forward is counted in the update only): the rest of
+    # the loop is what the timers left, never negative, and the parts add up to the whole run
+    assert parts["rest of the loop"] >= 0
+    out = capsys.readouterr().out
+    sps = float(re.search(r"frames, ([\d,]+) SPS \(timers on\)", out).group(1).replace(",", ""))
+    assert sum(parts.values()) == pytest.approx(1e3 / sps, rel=1e-3)  # SPS is printed rounded
