@@ -327,3 +327,39 @@ def test_the_reproduction_queue_names_runnable_grids(capsys):
         argv = [env.get(w, w) for w in words]
         assert run_grid.main(argv + ["--dry-run"]) == 0, line
         assert "ppo_" in capsys.readouterr().out, line  # at least one run listed
+
+
+def test_table33_reads_hetero_runs_beside_the_thesis(tmp_path, capsys):
+    """A running run's marks come from metrics.jsonl (the first update at or above them, with 100
+    episodes in the window), a finished one's from summary.json; unreached marks read '> N'."""
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import table33
+
+    def run(name, config, rows, summary=None):
+        d = tmp_path / name
+        d.mkdir()
+        (d / "config.json").write_text(json.dumps({"config": config}))
+        (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+        if summary is not None:
+            (d / "summary.json").write_text(json.dumps(summary))
+        return str(d)
+
+    def r(ep_s, sr_s, opt, ep_n, sr_n, steps=(float("nan"), 500.0)):
+        return {"skilled/episodes": ep_s, "skilled/success_rate": sr_s, "skilled/success_rate_opt": opt,
+                "non_skilled/episodes": ep_n, "non_skilled/success_rate": sr_n,
+                "skilled/steps_to_goal": steps[0], "non_skilled/steps_to_goal": steps[1]}
+    # 0.95 at 50 episodes does not count (no full window); skilled reaches 0.9 at 150, non-skilled at 120
+    running = run("cc", "CC_CC_sh_action_filter", [r(50, 0.95, 0.9, 40, 0.95), r(110, 0.85, 0.1, 120, 0.9),
+                                                    r(150, 0.91, 0.5, 160, 0.99, (420.5, 480.25))])
+    done = run("ic", "IC_IC", [r(300, 0.2, 0.0, 300, 0.3)], summary={
+        "interrupted": False,
+        "skilled": {"episodes_to_90_success": None, "episodes_to_80_success_opt": None, "steps_to_goal": 1200.0},
+        "non_skilled": {"episodes_to_90_success": 2, "steps_to_goal": 999.0}})
+    png = tmp_path / "plots" / "t.png"
+    lines = table33.main([running, done, "--out", str(png)])
+    assert lines[2] == "| CC_CC_sh_action_filter (running) | 150 | 120 | > 150 | 420.5 | 480.2 |"
+    assert lines[3].startswith("| CC_CC_sh_action_filter, thesis | 1208 | 858 | 2378 |")
+    assert lines[4] == "| IC_IC | > 300 | 2 | > 300 | 1200.0 | 999.0 |"
+    assert png.stat().st_size > 10_000
+    with pytest.raises(SystemExit):
+        table33.main([str(tmp_path / "nothing")])
