@@ -62,13 +62,13 @@ class Args:
     adam_eps: float = 1e-5  # epsilon of Adam
     gamma: float = 0.99  # the discount factor gamma
     gae_lambda: float = 0.95  # the lambda of the generalized advantage estimation
-    num_minibatches: int = 16  # minibatches per epoch (must divide num_envs * num_steps; 16 of 128 here)
+    num_minibatches: int = 16  # minibatches per epoch (must divide num_envs * num_steps: 16 of 128)
     update_epochs: int = 4  # the K epochs to update the policy
     norm_adv: bool = True  # if toggled, advantages are normalised per minibatch
     clip_coef: float = 0.2  # the surrogate clipping coefficient
     clip_vloss: bool = True  # if toggled, the value loss is clipped as in the PPO paper
     ent_coef: float = 0.01  # coefficient of the entropy bonus
-    vf_coef: float = 0.25  # c1 of Eq. 2.22 on (V - V_target)^2; thesis 0.5, 0.25 learns faster here (docs)
+    vf_coef: float = 0.25  # c1 of Eq. 2.22 on (V - V_target)^2; thesis 0.5; 0.25 learned faster (docs)
     max_grad_norm: float = 0.5  # the maximum norm for gradient clipping
     target_kl: Optional[float] = None  # the target KL divergence for early stopping of the epochs
     network: Literal["default", "lightweight"] = "lightweight"  # conv trunk + heads, or actor/critic MLPs
@@ -87,7 +87,7 @@ class Args:
     seed: int = 1  # seed of python, numpy and torch; env i is seeded with seed + 10000 * i
     torch_deterministic: bool = True  # if toggled, `torch.backends.cudnn.deterministic=True`
     cuda: bool = True  # if toggled, cuda is used when a GPU is available
-    torch_threads: int = 1  # torch threads (0: torch's default); 1 stays fast on a shared machine
+    torch_threads: int = 1  # torch threads (0: torch's default); 1, so that two runs or one CPU lose nothing
     track: bool = False  # if toggled, the run is tracked with wandb (works with WANDB_MODE=offline)
     wandb_project_name: str = "im-sample-efficiency"  # the wandb project name
     wandb_entity: Optional[str] = None  # the entity (team) of the wandb project
@@ -296,9 +296,9 @@ def ppo_update(agent, optimizer, args, b, device):
 
 def train(args):
     run_dir, ckpt = open_run(args, resume_keys=("network", "episodic_scaling", "count_key", "num_levels"))
-    device = seeded_device(args)
+    device = seeded_device(args)  # seeds python, numpy and torch (ppo.py's preamble)
 
-    envs = make_envs(args, run_dir)
+    envs = make_envs(args, run_dir)  # obs: the 7x7x3 view's codes; info["level"]: the level's hash
     obs_shape = envs.single_observation_space.shape
     N, T = args.num_envs, args.num_steps
     batch_size = N * T
@@ -306,6 +306,7 @@ def train(args):
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps)
 
     bebold = BeBoldBonus(N, args.episodic_scaling)
+    # Run: logging, checkpoints, signals; with --resume it restores these objects and the RNGs
     run = Run(args, run_dir, ckpt, agent=agent, optimizer=optimizer, counts=bebold.counts)
     global_step, update = run.global_step, run.update
     num_updates = args.total_timesteps // batch_size
@@ -321,7 +322,7 @@ def train(args):
     trunc_value_buf = np.zeros((T, N), dtype=np.float32)  # V(real last obs) of truncated steps
 
     # A resumed run starts new episodes on new levels (episodes in flight are not saved).
-    next_obs, infos = envs.reset(seed=env_seeds(args.seed, N, offset=7919 * update))  # 7919: a prime
+    next_obs, infos = envs.reset(seed=env_seeds(args.seed, N, offset=7919 * update))  # 7919, prime: no repeat
     for i, key in enumerate(state_keys(args, next_obs, [None] * N, infos)):
         bebold.start(i, key)  # BeBold counts the first state of every episode (s_t of its first step)
     while update < num_updates and not run.stop:
@@ -455,8 +456,8 @@ def make_env(env_id, idx, args, run_dir):
 
 
 def make_envs(args, run_dir, num_envs=None, capture_video=None):
-    """gymnasium's SyncVectorEnv in this process: the fastest here once the machine is shared
-    (docs/results.md, throughput)."""
+    """gymnasium's SyncVectorEnv in this process, SAME_STEP autoreset (split_autoreset relies on it);
+    one process, as it stays fast when the machine is shared (docs/results.md, throughput)."""
     env_args = args if capture_video is None else _replace(args, capture_video=capture_video)
     env_fns = [make_env(args.env_id, i, env_args, run_dir) for i in range(num_envs or args.num_envs)]
     return gym.vector.SyncVectorEnv(env_fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
@@ -612,7 +613,7 @@ def seeded_device(args):
     torch.backends.cudnn.deterministic = args.torch_deterministic
     if args.torch_threads > 0:
         torch.set_num_threads(args.torch_threads)
-    torch.distributions.Distribution.set_default_validate_args(False)  # checks cost ~30% of a forward
+    torch.distributions.Distribution.set_default_validate_args(False)  # its checks: ~30% of a forward
     return torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
 

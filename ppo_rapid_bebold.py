@@ -3,17 +3,18 @@
 Thesis: A. Andres, "Intrinsic motivation for sample efficiency in RL" (2023), ch. 5 (Secs. 5.2-5.5);
 RAPID as in D. Zha et al. (2021). The on-policy part is ppo_bebold.py's.
 
-    r_t = r_ext_t + beta * r_int_t, beta = 0.005 (Sec. 5.2.2); --im (Fig. 5.5): bebold (Eq. 4.5),
-          counts 1/sqrt(N(s')), counts-first 1/sqrt(N(s')) * 1[N_ep(s') == 1], or none (RAPID alone)
+    r_t = r_ext_t + beta * r_int_t, beta = 0.005 (Sec. 5.2.2); --im (Fig. 5.5): bebold
+          max(1/N(s') - 1/N(s), 0) * 1[N_ep(s') == 1] (Eq. 4.5), counts 1/sqrt(N(s')),
+          counts-first 1/sqrt(N(s')) * 1[N_ep(s') == 1], or none (RAPID alone)
     S = w0 S_ext + w1 S_local + w2 S_global, w = (1, 0.1, 0.001)                        (Eq. 5.1)
         S_ext the episode's extrinsic return, S_local distinct observations / length, S_global the
-        mean over its steps of 1/sqrt(N(o)) under the buffer's own counts (recomputed as they change)
+        mean over its steps of 1/sqrt(N(o)), N(o) over every episode ever added (not the bonus's N)
     L_BC = - E_{(o, a) ~ buffer} [log pi(a | o)]                                         (Eq. 2.26)
 
 Every finished episode is ranked into a buffer of the best --buffer-size transitions (o_t, a_t) by
-its score; behaviour cloning runs --bc-updates-per-episode steps for each finished episode
-(--bc-schedule episode, RAPID) or b per a PPO updates (--bc-schedule ratio --bc-ratio a:b,
-Figs. 5.7, 5.9); xi, off-policy per PPO update, is logged (Fig. 5.6, Table 5.1).
+its score; an off-policy update is --bc-updates-per-episode behaviour-cloning steps, one for each
+finished episode (--bc-schedule episode, RAPID) or b per a PPO updates (--bc-schedule ratio
+--bc-ratio a:b, Figs. 5.7, 5.9); xi, off-policy updates per PPO update, is logged (Table 5.1).
 
 Where it differs from the thesis and RAPID's code (the why in docs/rapid_bebold.md): the PPO of
 ppo_bebold.py (16 x 128 steps, 16 minibatches of 128, lr 3e-4, c1 0.25); the episodes of a rollout are
@@ -74,13 +75,13 @@ class Args:
     adam_eps: float = 1e-5  # epsilon of Adam
     gamma: float = 0.99  # the discount factor gamma
     gae_lambda: float = 0.95  # the lambda of the generalized advantage estimation
-    num_minibatches: int = 16  # minibatches per epoch (must divide num_envs * num_steps; 16 of 128 here)
+    num_minibatches: int = 16  # minibatches per epoch (must divide num_envs * num_steps: 16 of 128)
     update_epochs: int = 4  # the K epochs to update the policy
     norm_adv: bool = True  # if toggled, advantages are normalised per minibatch
     clip_coef: float = 0.2  # the surrogate clipping coefficient
     clip_vloss: bool = True  # if toggled, the value loss is clipped as in the PPO paper
     ent_coef: float = 0.01  # coefficient of the entropy bonus
-    vf_coef: float = 0.25  # c1 of Eq. 2.22 on (V - V_target)^2; thesis 0.5, 0.25 learns faster here (docs)
+    vf_coef: float = 0.25  # c1 of Eq. 2.22 on (V - V_target)^2; thesis 0.5; 0.25 learned faster (docs)
     max_grad_norm: float = 0.5  # the maximum norm for gradient clipping
     target_kl: Optional[float] = None  # the target KL divergence for early stopping of the epochs
     network: Literal["default", "lightweight"] = "lightweight"  # conv trunk + heads, or actor/critic MLPs
@@ -100,7 +101,7 @@ class Args:
     seed: int = 1  # seed of python, numpy and torch; env i is seeded with seed + 10000 * i
     torch_deterministic: bool = True  # if toggled, `torch.backends.cudnn.deterministic=True`
     cuda: bool = True  # if toggled, cuda is used when a GPU is available
-    torch_threads: int = 1  # torch threads (0: torch's default); 1 stays fast on a shared machine
+    torch_threads: int = 1  # torch threads (0: torch's default); 1, so that two runs or one CPU lose nothing
     track: bool = False  # if toggled, the run is tracked with wandb (works with WANDB_MODE=offline)
     wandb_project_name: str = "im-sample-efficiency"  # the wandb project name
     wandb_entity: Optional[str] = None  # the entity (team) of the wandb project
@@ -273,7 +274,7 @@ class RankingBuffer:
         self.obs = np.zeros((0,) + tuple(obs_shape), dtype=np.uint8)
         self.actions = np.zeros(0, dtype=np.int64)
         self.row_episode = np.zeros(0, dtype=np.int64)
-        self.episodes = {}  # episode number -> dict(ext, local, obs_ids, level)
+        self.episodes = {}  # episode number -> dict(ext, obs_ids, level)
         self.staged = []
         self.next_episode = 0
 
@@ -404,9 +405,9 @@ def ppo_update(agent, optimizer, args, b, device):
 
 def train(args):
     run_dir, ckpt = open_run(args, resume_keys=("network", "im", "count_key", "num_levels", "buffer_size"))
-    device = seeded_device(args)
+    device = seeded_device(args)  # seeds python, numpy and torch (ppo.py's preamble)
 
-    envs = make_envs(args, run_dir)
+    envs = make_envs(args, run_dir)  # obs: the 7x7x3 view's codes; info["level"]: the level's hash
     obs_shape = envs.single_observation_space.shape
     N, T = args.num_envs, args.num_steps
     batch_size = N * T
@@ -417,8 +418,9 @@ def train(args):
     bonus = IntrinsicBonus(N, args.im) if args.im != "none" else None
     buffer = RankingBuffer(args.buffer_size, obs_shape, (args.w0, args.w1, args.w2))
     bc_schedule = BCSchedule(args.bc_schedule, args.bc_ratio)
-    level_index = level_hashes(args) if args.num_levels > 0 else None
+    level_index = level_hashes(args) if args.num_levels > 0 else None  # logging only (appendix)
     totals = {"offpolicy": 0}  # off-policy updates so far (xi = offpolicy / updates)
+    # Run: logging, checkpoints, signals; with --resume it restores these objects and the RNGs
     run = Run(args, run_dir, ckpt, agent=agent, optimizer=optimizer, bc_optimizer=bc_optimizer,
               counts=bonus.counts if bonus is not None else {}, buffer=buffer, bc_schedule=bc_schedule,
               totals=totals)
@@ -440,9 +442,9 @@ def train(args):
     discounted = DiscountedReturns(N, args.gamma)  # logging only (appendix)
 
     # A resumed run starts new episodes on new levels (episodes in flight are not saved).
-    next_obs, infos = envs.reset(seed=env_seeds(args.seed, N, offset=7919 * update))  # 7919: a prime
+    next_obs, infos = envs.reset(seed=env_seeds(args.seed, N, offset=7919 * update))  # 7919, prime: no repeat
     ep_level[:] = infos["level"]
-    if bonus is not None:  # BeBold counts the first state of every episode (s_t of its first step)
+    if bonus is not None:  # every --im counts each episode's s_0 (BeBold needs N(s_t) of its first step)
         for i, key in enumerate(state_keys(args, next_obs, [None] * N, infos)):
             bonus.start(i, key)
     while update < num_updates and not run.stop:
@@ -450,12 +452,12 @@ def train(args):
         if args.anneal_lr:
             optimizer.param_groups[0]["lr"] = (1.0 - (update - 1.0) / num_updates) * args.learning_rate
         trunc_value_buf[:] = 0.0
-        finished = 0
+        finished = 0  # episodes ended in this rollout (BC is scheduled per episode)
 
         # Rollout --------------------------------------------------------------------------------
         for step in range(T):
             global_step += N
-            obs_buf[step] = obs_t = next_obs  # a fresh array every step: safe to keep rows of
+            obs_buf[step] = obs_t = next_obs  # a new array every step, so ep_obs may keep its rows
             with torch.inference_mode():
                 logits, value = agent(torch.from_numpy(next_obs).to(device).float())
                 dist = torch.distributions.Categorical(logits=logits)
@@ -491,7 +493,7 @@ def train(args):
                 buffer.add(ep_obs[i], ep_actions[i], ep_ext[i], ep_level[i])
                 finished += 1
                 ep_obs[i], ep_actions[i], ep_ext[i] = [], [], 0.0
-                ep_level[i] = infos["level"][i]
+                ep_level[i] = infos["level"][i]  # the new episode's level (the reset's info)
             run.episodes_ended(final_infos, global_step)
 
         rewards = r_ext_buf + args.beta * r_int_buf  # Eq. 2.25
@@ -515,6 +517,7 @@ def train(args):
 
         # RAPID: rank the new episodes in, then behaviour cloning (off-policy) --------------------
         buffer.rank()
+        # off-policy updates now: one per finished episode, or b / a per PPO update (the rest carried)
         offpolicy = bc_schedule(finished) if len(buffer) >= args.bc_batch_size else 0
         bc = [bc_update(agent, bc_optimizer, buffer, args.bc_batch_size, args.bc_max_grad_norm, device)
               for _ in range(offpolicy * args.bc_updates_per_episode)]
@@ -536,7 +539,7 @@ def train(args):
             "rapid/offpolicy_updates": offpolicy,
             "rapid/bc_steps": len(bc_losses),
             "rapid/xi": totals["offpolicy"] / update,
-            **buffer_diagnostics(buffer, level_index),
+            **buffer_diagnostics(buffer, level_index),  # Fig. 5.6's score parts, the level mix
         })
     envs.close()
 
@@ -706,8 +709,8 @@ def make_env(env_id, idx, args, run_dir):
 
 
 def make_envs(args, run_dir, num_envs=None, capture_video=None):
-    """gymnasium's SyncVectorEnv in this process: the fastest here once the machine is shared
-    (docs/results.md, throughput)."""
+    """gymnasium's SyncVectorEnv in this process, SAME_STEP autoreset (split_autoreset relies on it);
+    one process, as it stays fast when the machine is shared (docs/results.md, throughput)."""
     env_args = args if capture_video is None else _replace(args, capture_video=capture_video)
     env_fns = [make_env(args.env_id, i, env_args, run_dir) for i in range(num_envs or args.num_envs)]
     return gym.vector.SyncVectorEnv(env_fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
@@ -863,7 +866,7 @@ def seeded_device(args):
     torch.backends.cudnn.deterministic = args.torch_deterministic
     if args.torch_threads > 0:
         torch.set_num_threads(args.torch_threads)
-    torch.distributions.Distribution.set_default_validate_args(False)  # checks cost ~30% of a forward
+    torch.distributions.Distribution.set_default_validate_args(False)  # its checks: ~30% of a forward
     return torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
 

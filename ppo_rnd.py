@@ -6,7 +6,7 @@ Thesis: A. Andres, "Intrinsic motivation for sample efficiency in RL" (2023), ch
     r_int_t = (1/D) sum_d (f_hat(x_{t+1})_d - f(x_{t+1})_d)^2  (D features)          RND
       x = clip((s - mu) / sigma, -5, 5)  (Eq. 3.7, --rnd-obs-norm; mu, sigma from random play,
           then every rollout's s')
-      episodic scaling: ep / sqrt(N_ep(s')) (Eq. 4.4), first * 1[N_ep(s') == 1] (Eq. 4.5), then
+      episodic scaling: ep / sqrt(N_ep(s')) (Eq. 4.4), first * 1[N_ep(s') == 1] (Eq. 4.5's indicator), then
       / sigma(G_int), G_t = gamma G_{t-1} + r_int_t per env, never reset  (Eq. 3.6, --int-reward-norm)
     r_t = r_ext_t + beta_t * r_int_t, beta = 0.05, schedules as ppo_counts.py    (Eq. 2.25, Sec. 4.2.1)
 
@@ -73,13 +73,13 @@ class Args:
     adam_eps: float = 1e-8  # epsilon of Adam
     gamma: float = 0.99  # the discount factor gamma
     gae_lambda: float = 0.95  # the lambda of the generalized advantage estimation
-    num_minibatches: int = 8  # minibatches per epoch (must divide num_envs * num_steps; 8 of 256 here)
+    num_minibatches: int = 8  # minibatches per epoch (must divide num_envs * num_steps: 8 of 256)
     update_epochs: int = 4  # the K epochs to update the policy
     norm_adv: bool = False  # normalise advantages per minibatch (off: the thesis's ch. 4; CleanRL: on)
     clip_coef: float = 0.2  # the surrogate clipping coefficient
     clip_vloss: bool = False  # if toggled, the value loss is clipped as in the PPO paper
     ent_coef: float = 0.0005  # coefficient of the entropy bonus
-    vf_coef: float = 0.25  # c1 of Eq. 2.22 on (V - V_target)^2; thesis 0.5, 0.25 learns faster here (docs)
+    vf_coef: float = 0.25  # c1 of Eq. 2.22 on (V - V_target)^2; thesis 0.5; 0.25 learned faster (docs)
     max_grad_norm: float = 0.5  # the maximum norm for gradient clipping
     target_kl: Optional[float] = None  # the target KL divergence for early stopping of the epochs
     network: Literal["default", "lightweight"] = "default"  # conv trunk + heads, or actor/critic MLPs 64-64
@@ -98,7 +98,7 @@ class Args:
     seed: int = 1  # seed of python, numpy and torch; env i is seeded with seed + 10000 * i
     torch_deterministic: bool = True  # if toggled, `torch.backends.cudnn.deterministic=True`
     cuda: bool = True  # if toggled, cuda is used when a GPU is available
-    torch_threads: int = 1  # torch threads (0: torch's default); 1 stays fast on a shared machine
+    torch_threads: int = 1  # torch threads (0: torch's default); 1, so that two runs or one CPU lose nothing
     track: bool = False  # if toggled, the run is tracked with wandb (works with WANDB_MODE=offline)
     wandb_project_name: str = "im-sample-efficiency"  # the wandb project name
     wandb_entity: Optional[str] = None  # the entity (team) of the wandb project
@@ -366,9 +366,9 @@ def train(args):
     run_dir, ckpt = open_run(args, resume_keys=("network", "im_network", "im_thesis_nets", "beta_schedule",
                                                 "episodic_scaling", "count_key", "int_reward_norm",
                                                 "rnd_obs_norm"))
-    device = seeded_device(args)
+    device = seeded_device(args)  # seeds python, numpy and torch (ppo.py's preamble)
 
-    envs = make_envs(args, run_dir)
+    envs = make_envs(args, run_dir)  # 16 envs in this process; obs: the 7x7x3 view's raw codes
     obs_shape = envs.single_observation_space.shape
     N, T = args.num_envs, args.num_steps
     batch_size = N * T
@@ -388,6 +388,7 @@ def train(args):
     # NGU's network sees beta_i / beta in [0, 1], so its input scale does not depend on beta.
     ngu_input = torch.as_tensor(env_betas / max(args.beta, 1e-12), device=device)[:, None] if ngu else None
 
+    # Run: logging, checkpoints, signals; with --resume it restores these objects and the RNGs
     run = Run(args, run_dir, ckpt, agent=agent, optimizer=optimizer, rnd=rnd, rnd_optimizer=rnd_optimizer,
               obs_rms=rnd.obs_rms, return_norm=return_norm, adaptive=adaptive)
     if ckpt is None and args.rnd_obs_norm and args.obs_norm_init_steps > 0:
@@ -407,12 +408,12 @@ def train(args):
     trunc_value_buf = np.zeros((T, N), dtype=np.float32)  # V(real last obs) of truncated steps
 
     # A resumed run starts new episodes on new levels (episodes in flight are not saved).
-    next_obs, infos = envs.reset(seed=env_seeds(args.seed, N, offset=7919 * update))  # 7919: a prime
+    next_obs, infos = envs.reset(seed=env_seeds(args.seed, N, offset=7919 * update))  # 7919, prime: no repeat
     while update < num_updates and not run.stop:
         update += 1
         if args.anneal_lr:
             optimizer.param_groups[0]["lr"] = (1.0 - (update - 1.0) / num_updates) * args.learning_rate
-        step0 = global_step
+        step0 = global_step  # frames before this rollout: the parametric beta's t
         trunc_value_buf[:] = 0.0
 
         # Rollout --------------------------------------------------------------------------------
@@ -460,6 +461,8 @@ def train(args):
         r_int_buf = r_int_buf.astype(np.float32)
 
         # Intrinsic coefficient beta and combined reward ---------------------------------------
+        # beta_t per (step, env): static, parametric (Eq. 4.7, in frames), adaptive (Eqs. 4.8, 4.9, from
+        # this rollout's per-env intrinsic sums) or NGU's fixed betas; r = r_ext + beta r_int (Eq. 2.25)
         beta = rollout_beta(args, adaptive, env_betas, r_int_buf, step0)
         rewards = combine_rewards(r_ext_buf, r_int_buf, beta, args.divide_by_one_plus_beta)
 
@@ -554,8 +557,8 @@ def make_env(env_id, idx, args, run_dir):
 
 
 def make_envs(args, run_dir, num_envs=None, capture_video=None):
-    """gymnasium's SyncVectorEnv in this process: the fastest here once the machine is shared
-    (docs/results.md, throughput)."""
+    """gymnasium's SyncVectorEnv in this process, SAME_STEP autoreset (split_autoreset relies on it);
+    one process, as it stays fast when the machine is shared (docs/results.md, throughput)."""
     env_args = args if capture_video is None else _replace(args, capture_video=capture_video)
     env_fns = [make_env(args.env_id, i, env_args, run_dir) for i in range(num_envs or args.num_envs)]
     return gym.vector.SyncVectorEnv(env_fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
@@ -831,7 +834,7 @@ def seeded_device(args):
     torch.backends.cudnn.deterministic = args.torch_deterministic
     if args.torch_threads > 0:
         torch.set_num_threads(args.torch_threads)
-    torch.distributions.Distribution.set_default_validate_args(False)  # checks cost ~30% of a forward
+    torch.distributions.Distribution.set_default_validate_args(False)  # its checks: ~30% of a forward
     return torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
 
