@@ -8,8 +8,9 @@ Thesis: A. Andres, "Intrinsic motivation for sample efficiency in RL" (2023), ch
     r_t = r_ext_t + beta_t * r_int_t                                 (Eq. 2.25)
     beta_t (Sec. 4.2.1): static beta; parametric A + (beta - A) / (1 + exp(-16 B (1 - t / F)))^20,
       A = beta / 100, F the run's frames (Eq. 4.7); adaptive beta * min(G / H, 1), G the env's
-      intrinsic sum over this rollout, H its mean over past rollouts (Eqs. 4.8, 4.9); ngu: one
-      fixed beta per env, fed to the network, the last env's 0
+      intrinsic sum over this rollout, H its mean over the rollouts so far, this one included (Eq.
+      4.8; the last w with --adaptive-window w, Eq. 4.9); ngu: one fixed beta per env, fed to the
+      network, the last env's 0
 
 N counts the 7x7x3 egocentric view (``--count-key grid``: the full grid state), N_ep the same
 within the episode (cleared when it ends); the reset observation is not counted. One value head
