@@ -90,3 +90,42 @@ def test_resume_restores_every_rng_before_training_goes_on(module, tmp_path, mon
     # and that is not what seeding alone gives
     torch.manual_seed(1)
     assert not torch.equal(saved["torch"], torch.get_rng_state())
+
+
+def same_state(a, b):
+    """Nested equality of checkpoint contents (tensors, arrays, NaN-safe floats, lists, dicts)."""
+    if isinstance(a, dict):
+        return isinstance(b, dict) and set(a) == set(b) and all(same_state(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return isinstance(b, (list, tuple)) and len(a) == len(b) and all(same_state(x, y) for x, y in zip(a, b))
+    if isinstance(a, torch.Tensor):
+        return isinstance(b, torch.Tensor) and torch.equal(a, b)
+    if isinstance(a, np.ndarray):
+        return np.array_equal(a, b, equal_nan=a.dtype.kind == "f")
+    if isinstance(a, float) and a != a:
+        return isinstance(b, float) and b != b
+    return a == b
+
+
+@pytest.mark.parametrize("extra", [["--curiosity-type", "rnd"], ["--curiosity-type", "counts"]], ids=["rnd", "counts"])
+def test_hetero_restore_loads_everything_its_checkpoint_holds(extra, tmp_path, monkeypatch):
+    """restore() then checkpoint_state() gives the checkpoint back: every network, optimiser,
+    normaliser, tracker, the counts or RND, the figure maps and the RNGs are restored."""
+    import types
+
+    monkeypatch.chdir(tmp_path)
+    argv = HETERO + ["--map-dir", str(tmp_path / "maps"), "--max-episode-steps", "4"] + extra  # games end
+    assert isinstance(run_main(ph, argv + ["--run-name", "c", "--save-model"]), dict)
+    path = tmp_path / "runs" / "c" / "checkpoint.pt"
+    checked = []
+    real = ph.restore
+
+    def restore_then_compare(ckpt, saved):
+        out = real(ckpt, saved)
+        again = ph.checkpoint_state(types.SimpleNamespace(**ckpt["args"]), ckpt["update"], ckpt["global_step"], saved)
+        checked.append(same_state(ph._from_safe(ph._to_safe(again)), ckpt))
+        return out
+
+    monkeypatch.setattr(ph, "restore", restore_then_compare)
+    assert isinstance(run_main(ph, argv + ["--total-timesteps", "32", "--resume", str(path)]), dict)
+    assert checked == [True]

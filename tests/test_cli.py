@@ -174,3 +174,15 @@ def test_capture_video_records_env_0(tmp_path, monkeypatch):
     run_main(SMALL + ["--run-name", "v", "--capture-video"])
     videos = list((tmp_path / "runs" / "v" / "videos").glob("*.mp4"))
     assert videos and all(v.stat().st_size > 0 for v in videos)
+
+
+@pytest.mark.parametrize("threads, expected", [("2", [2]), ("0", [])], ids=["two", "torch's default"])
+def test_torch_threads_are_what_the_run_asks(threads, expected, tmp_path, monkeypatch):
+    """--torch-threads N sets N torch threads before training (the default 1 keeps two runs, or a
+    one-CPU task, fast); 0 leaves torch's own choice."""
+    monkeypatch.chdir(tmp_path)
+    calls = []
+    monkeypatch.setattr(torch, "set_num_threads", calls.append)
+    assert isinstance(run_main(SMALL + ["--torch-threads", threads]), dict)
+    assert calls == expected
+    assert pc.Args().torch_threads == 1

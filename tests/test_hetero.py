@@ -295,6 +295,8 @@ def test_smoke_runs(extra, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     summary = run_main(ph, TINY + extra + ["--map-dir", str(tmp_path / "maps"), "--run-name", "r"])
     assert summary["global_step"] == 32 and summary["agent_steps_total"] == 64  # 2 updates of 8 steps x 2 envs
+    # SPS counts both agents' steps, over the same wall time as wall_time_s (a fresh run)
+    assert summary["SPS"] == pytest.approx(summary["agent_steps_total"] / summary["wall_time_s"])
     run = tmp_path / "runs" / "r"
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert len(rows) == 2 and "skilled/success_rate" in rows[-1] and "non_skilled/entropy" in rows[-1]
@@ -374,6 +376,7 @@ def test_checkpoint_resume_and_a_refused_resume(tmp_path, monkeypatch):
     # the skilled view counts both agents' steps; the non-skilled one its own (the skilled
     # agent's are held back by the tree filter until its episodes end)
     assert ckpt["update"] == 2 and ckpt["global_step"] == 32
+    assert json.loads((tmp_path / "runs" / "r" / "config.json").read_text())["num_envs_per_agent"] == 2
     assert {o["param_groups"][0]["eps"] for o in ckpt["actor_optimizers"] + ckpt["critic_optimizers"]} == {1e-8}
     assert ckpt["counts"][0].sum() == 64 and ckpt["counts"][1].sum() == 32
     # a run killed after its checkpoint had logged one more update; the resumed run redoes it
