@@ -22,7 +22,7 @@ the thesis (the why in docs/bebold.md): 16 minibatches of 128 and lr 3e-4 (thesi
 --num-minibatches 4 --learning-rate 1e-4 --ent-coef 0.01 --activation tanh --vf-coef 0.5
 
 Usage:  python ppo_bebold.py --env MiniGrid-KeyCorridorS4R3-v0
-Docs:   docs/bebold.md. The appendix: envs and levels, checks, checkpoints, signals, logging.
+Docs:   docs/bebold.md. The appendix: checks, envs and levels, checkpoints, signals, logging.
 """
 
 import difflib
@@ -62,7 +62,7 @@ class Args:
     adam_eps: float = 1e-5  # epsilon of Adam
     gamma: float = 0.99  # the discount factor gamma
     gae_lambda: float = 0.95  # the lambda of the generalized advantage estimation
-    num_minibatches: int = 16  # minibatches per epoch (must divide num_envs * num_steps: 16 of 128)
+    num_minibatches: int = 16  # minibatches per epoch (must divide num_envs * num_steps; 16 of 128)
     update_epochs: int = 4  # the K epochs to update the policy
     norm_adv: bool = True  # if toggled, advantages are normalised per minibatch
     clip_coef: float = 0.2  # the surrogate clipping coefficient
@@ -395,7 +395,7 @@ def train(args):
                       parameters=network_parameters(agent))
 
 
-# ===== Appendix (skip on first reading): envs and levels, checks, checkpoints, signals, logging, evaluation
+# ===== Appendix (skip on first reading): checks, envs and levels, checkpoints, signals, logging, evaluation
 def check_args(args):
     check_common_args(args)
     if args.num_levels < 0:
@@ -613,7 +613,7 @@ def seeded_device(args):
     torch.backends.cudnn.deterministic = args.torch_deterministic
     if args.torch_threads > 0:
         torch.set_num_threads(args.torch_threads)
-    torch.distributions.Distribution.set_default_validate_args(False)  # its checks: ~30% of a forward
+    torch.distributions.Distribution.set_default_validate_args(False)  # checks slow these small forwards
     return torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
 

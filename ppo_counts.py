@@ -24,7 +24,7 @@ thesis and its code (the why in docs/counts.md):
 - r is not divided by (1 + beta) (``--divide-by-one-plus-beta`` does, as that code).
 
 Usage:  python ppo_counts.py --env MiniGrid-MultiRoom-N7-S4-v0 --episodic-scaling ep
-Docs:   docs/counts.md. The appendix: envs, the beta schedules, checks, checkpoints, signals, logging.
+Docs:   docs/counts.md. The appendix: checks, envs, the beta schedules, checkpoints, signals, logging.
 """
 
 import difflib
@@ -67,7 +67,7 @@ class Args:
     adam_eps: float = 1e-8  # epsilon of Adam
     gamma: float = 0.99  # the discount factor gamma
     gae_lambda: float = 0.95  # the lambda of the generalized advantage estimation
-    num_minibatches: int = 8  # minibatches per epoch (must divide num_envs * num_steps: 8 of 256)
+    num_minibatches: int = 8  # minibatches per epoch (must divide num_envs * num_steps; 8 of 256)
     update_epochs: int = 4  # the K epochs to update the policy
     norm_adv: bool = False  # normalise advantages per minibatch (off: the thesis's ch. 4; CleanRL: on)
     clip_coef: float = 0.2  # the surrogate clipping coefficient
@@ -296,7 +296,7 @@ def train(args):
     run_dir, ckpt = open_run(args, resume_keys=("network", "beta_schedule", "episodic_scaling", "count_key"))
     device = seeded_device(args)  # seeds python, numpy and torch (ppo.py's preamble)
 
-    envs = make_envs(args, run_dir)  # 16 envs in this process; obs: the 7x7x3 view's raw codes
+    envs = make_envs(args, run_dir)  # --num-envs envs in this process; obs: the 7x7x3 view's raw codes
     obs_shape = envs.single_observation_space.shape
     N, T = args.num_envs, args.num_steps
     batch_size = N * T
@@ -308,9 +308,9 @@ def train(args):
 
     # Intrinsic motivation: the counts, and beta
     counter = CountBonus(N, args.episodic_scaling)
-    adaptive = AdaptiveBeta(args.beta, N, args.adaptive_window)
+    adaptive = AdaptiveBeta(args.beta, N, args.adaptive_window)  # used by --beta-schedule adaptive
     env_betas = ngu_betas(args.beta, N, args.beta_decay_smoothness) if ngu else None
-    # NGU's network sees beta_i / beta in [0, 1], so its input scale does not depend on beta.
+    # NGU: env i's fixed beta_i (the last env's 0); the network sees beta_i / beta, in [0, 1]
     ngu_input = torch.as_tensor(env_betas / max(args.beta, 1e-12), device=device)[:, None] if ngu else None
 
     # Run: logging, checkpoints, signals; with --resume it restores these objects and the RNGs
@@ -409,7 +409,7 @@ def train(args):
     return run.finish(policy, device, unique_states=len(counter.counts), parameters=network_parameters(agent))
 
 
-# ===== Appendix (skip on first reading): envs, the beta schedules, checks, checkpoints, signals, logging
+# ===== Appendix (skip on first reading): checks, envs, the beta schedules, checkpoints, signals, logging
 def check_args(args):
     check_common_args(args)
     if args.beta_decay_smoothness <= 0:
@@ -658,7 +658,7 @@ def seeded_device(args):
     torch.backends.cudnn.deterministic = args.torch_deterministic
     if args.torch_threads > 0:
         torch.set_num_threads(args.torch_threads)
-    torch.distributions.Distribution.set_default_validate_args(False)  # its checks: ~30% of a forward
+    torch.distributions.Distribution.set_default_validate_args(False)  # checks slow these small forwards
     return torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
 

@@ -25,8 +25,8 @@ CC_CC_sh_action_filter (default); a centralized critic is uvfa in Setup 3, centr
 reward 1 at the goal; the episode cap is a truncation (bootstrapped), the goal a terminal.
 
 Usage:  python ppo_hetero_centralized.py   (Setup 3, the thesis's extended map, far fixed start)
-Docs:   docs/hetero_centralized.md. The game, its maps (built from the stock WAD on first use),
-running statistics, checks, metrics, checkpoints and logging are in the appendix ("# =====").
+Docs:   docs/hetero_centralized.md. Running statistics, the game and its maps (built from the stock
+WAD on first use), checks, metrics, logging and checkpoints are in the appendix ("# =====").
 """
 
 import json
@@ -102,7 +102,7 @@ class Args:
     # Run management
     exp_name: str = os.path.basename(__file__)[: -len(".py")]  # the experiment's name (part of the run name)
     run_name: Optional[str] = None  # folder under runs/; default setup{S}_{spawn}__{config}__{seed}__{time}
-    seed: int = 1  # seed of python, numpy, torch and the games (game i of agent k: seed + 10000 (kn + i))
+    seed: int = 1  # seed of python, numpy, torch and the games (game i of agent k: seed + 10000 (k N + i))
     torch_threads: int = 1  # 1 holds up on a shared machine; 2 is faster on an idle one (docs)
     bf16: bool = False  # conv trunks in bfloat16 autocast (faster on CPUs with AMX)
     track: bool = False  # if toggled, the run is tracked with wandb (works with WANDB_MODE=offline)
@@ -142,8 +142,8 @@ def layer_init(layer, std=np.sqrt(2), bias_const=0.0):
 
 
 class ChannelsLast(nn.Module):
-    """Why: on this CPU the convolutions' forward + backward run about 2x faster in channels-last
-    memory layout (measured on a batch of 150 42x42x4 frames)."""
+    """Speed only: PyTorch's CPU convolutions run forward + backward about 2x faster in channels-last
+    memory layout; the results are the same."""
 
     def forward(self, x):
         return x.contiguous(memory_format=torch.channels_last)
@@ -466,9 +466,9 @@ def ppo_update(actor, actor_opt, critic, critic_opt, b, args, agent_id):
 
 
 # Training ----------------------------------------------------------------------------------------
-def train(args):
-    run_dir = open_run(args)
-    wad = map_path(args)
+def train(args):  # args arrive resolved (resolve_args): the preset and the setup fill the None fields
+    run_dir = open_run(args)  # seeds python, numpy and torch, sets the threads; runs/{run_name}
+    wad = map_path(args)  # the setup's map, built once from the stock my_way_home.wad, then cached
     N, T = args.num_envs_per_agent, args.num_steps
     envs = [make_agent_envs(args, wad, skilled=(k == 0), run_dir=run_dir) for k in range(2)]
     n_actions = [N_UNION, N_UNION - 1]
@@ -555,9 +555,9 @@ def train(args):
                 b["probs"][t] = dist.probs.numpy()
                 next_obs, reward, term, trunc, infos = envs[k].step(action.numpy())
                 done = term | trunc
-                for i in range(N):
+                for i in range(N):  # env_info: this step's info (final_info where the game ended)
                     x, y = float(env_info(infos, "x", i)), float(env_info(infos, "y", i))
-                    special = bool(env_info(infos, "special", i))
+                    special = bool(env_info(infos, "special", i))  # a step the non-skilled agent cannot make
                     ep_shortcut[k][i] |= bool(env_info(infos, "shortcut", i))
                     before, after = cell_of(*pos[k][i]), cell_of(x, y)
                     maps.visits[k][after] += 1
@@ -577,7 +577,7 @@ def train(args):
                         pos[k][i] = (x, y)
                 real_next = np.array([infos["final_obs"][i] if done[i] else next_obs[i] for i in range(N)],
                                      np.float32)
-                b["frames"][t] = real_next[:, -1:]
+                b["frames"][t] = real_next[:, -1:]  # RND's input: the newest frame of s' (blank at the goal)
                 b["r_ext"][t], b["term"][t], b["end"][t] = reward, term, done
                 starts[k] = done
                 obs[k] = next_obs
@@ -611,19 +611,8 @@ def train(args):
             logs[f"{AGENTS[k]}/intrinsic_reward_raw"] = float(raw.mean())
             logs[f"{AGENTS[k]}/intrinsic_reward"] = float(b["r_int"].mean())
             logs[f"{AGENTS[k]}/beta"] = beta
-        # where the agents' value estimates differ (Fig. 3.1b), on the states both critics see;
-        # every --map-interval updates, as it costs two more passes of both networks
-        with torch.no_grad():
-            if update % args.map_interval == 0 or update == 1:
-                for k in range(2):
-                    o = torch.as_tensor(buf[k]["obs"]).reshape((T * N, 4, 42, 42))
-                    probs = [torch.softmax(actors[j](o), -1).reshape(T, N, -1) for j in range(2)]
-                    # V_ext ([0]) of critic j on agent k's states; another network starts from a blank state
-                    state0 = [buf[k]["lstm0"] if critics[j] is critics[k] else critics[j].initial_state(N)
-                              for j in range(2)]
-                    v = [critic_values(critics[j], buf[k], probs[j], j, state0[j])[0].numpy()
-                         for j in range(2)]
-                    maps.add_value_difference(buf[k]["cells"], v[0] - v[1])
+        if update % args.map_interval == 0 or update == 1:  # Fig. 3.1b's map: two more network passes
+            maps.add_value_differences(actors, critics, buf)
 
         # PPO: each actor on its own data; the critic on each agent's batch in turn ----------------
         for k in range(2):
@@ -654,7 +643,7 @@ def train(args):
     return summary
 
 
-# ===== Appendix (skip on first reading): the game, maps, running statistics, checks, logging
+# ===== Appendix (skip on first reading): running statistics, the game and its maps, checks, logging
 # Running statistics: RND's frame standardisation (Eq. 3.7) and Eq. 3.6 -----------------------
 class RunningMeanStd:
     """Running mean and variance over batches (the parallel update of Chan et al.)."""
@@ -1031,7 +1020,7 @@ def patch_spawn(behavior, start, count, angle=None):
 
 
 def extend_setup3(m):
-    """The stock map made into the thesis's Setup 3 map (SETUP3_*); the door block comes after."""
+    """The stock map made into the thesis's Setup 3 map (SETUP3_*); build_map adds the door block."""
     for v in m.vertices:
         x, y = float(v["x"]), float(v["y"])
         for y_from, y_to, x0, x1 in SETUP3_MOVES:
@@ -1258,6 +1247,19 @@ class FigureMaps:
                 self.adv_int_sum[k][c] += abs(a_int[t, i])
                 self.adv_n[k][c] += 1
 
+    def add_value_differences(self, actors, critics, buf):
+        """Where the agents' value estimates differ (Fig. 3.1b): V_ext of critic 0 minus critic 1 on
+        each agent's rollout states (a critic that is not the agent's own starts from a blank state)."""
+        with torch.no_grad():
+            for k in range(2):
+                T, N = buf[k]["act"].shape
+                o = torch.as_tensor(buf[k]["obs"]).reshape((T * N, 4, 42, 42))
+                probs = [torch.softmax(actors[j](o), -1).reshape(T, N, -1) for j in range(2)]
+                state0 = [buf[k]["lstm0"] if critics[j] is critics[k] else critics[j].initial_state(N)
+                          for j in range(2)]
+                v = [critic_values(critics[j], buf[k], probs[j], j, state0[j])[0].numpy() for j in range(2)]
+                self.add_value_difference(buf[k]["cells"], v[0] - v[1])
+
     def add_value_difference(self, cells, diff):
         for t in range(cells.shape[0]):
             for i in range(cells.shape[1]):
@@ -1284,6 +1286,7 @@ class FigureMaps:
         return out
 
 
+# Run management: signals, map files, logging, run folder, checkpoints, summary -------------------
 class StopFlag:
     """Ctrl-C / SIGTERM set a flag; the loop stops at the end of the update in progress."""
 

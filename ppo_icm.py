@@ -18,7 +18,7 @@ their own Adam. One value head, one GAE (Eq. 2.18). --int-reward-norm divides by
 PPO defaults are ppo_counts.py's (the thesis's ch. 4 values but c1).
 
 Usage:  python ppo_icm.py --env MiniGrid-MultiRoom-N7-S4-v0 --episodic-scaling first
-Docs:   docs/icm.md. The appendix: envs, running statistics, checks, checkpoints, signals, logging.
+Docs:   docs/icm.md. The appendix: checks, envs, running statistics, checkpoints, signals, logging.
 """
 
 import difflib
@@ -66,7 +66,7 @@ class Args:
     adam_eps: float = 1e-8  # epsilon of Adam
     gamma: float = 0.99  # the discount factor gamma
     gae_lambda: float = 0.95  # the lambda of the generalized advantage estimation
-    num_minibatches: int = 8  # minibatches per epoch (must divide num_envs * num_steps: 8 of 256)
+    num_minibatches: int = 8  # minibatches per epoch (must divide num_envs * num_steps; 8 of 256)
     update_epochs: int = 4  # the K epochs to update the policy
     norm_adv: bool = False  # normalise advantages per minibatch (off: the thesis's ch. 4; CleanRL: on)
     clip_coef: float = 0.2  # the surrogate clipping coefficient
@@ -393,7 +393,7 @@ def train(args):
                                                 "count_key", "int_reward_norm"))
     device = seeded_device(args)  # seeds python, numpy and torch (ppo.py's preamble)
 
-    envs = make_envs(args, run_dir)  # 16 envs in this process; obs: the 7x7x3 view's raw codes
+    envs = make_envs(args, run_dir)  # --num-envs envs in this process; obs: the 7x7x3 view's raw codes
     obs_shape = envs.single_observation_space.shape
     N, T = args.num_envs, args.num_steps
     batch_size = N * T
@@ -511,7 +511,7 @@ def train(args):
     return run.finish(lambda obs: agent(obs)[0], device, parameters=parameters)
 
 
-# ===== Appendix (skip on first reading): envs, running statistics, checks, checkpoints, signals, logging
+# ===== Appendix (skip on first reading): checks, envs, running statistics, checkpoints, signals, logging
 def check_args(args):
     check_common_args(args)
     for name in ("im_learning_rate", "im_max_grad_norm"):
@@ -631,8 +631,8 @@ class RunningMeanStd:
 
 class IntrinsicReturnNorm:
     """Eq. 3.6: r_int / sigma(G_int). G_int is the discounted intrinsic return run forward in time
-    in each env, G_t = gamma * G_{t-1} + r_t, never reset (the intrinsic stream is not episodic,
-    as in OpenAI's RND); sigma is the running std of every G_t seen so far."""
+    in each env, G_t = gamma * G_{t-1} + r_t, never reset at episode ends (as OpenAI's RND's reward
+    filter; the advantages still stop there); sigma is the running std of every G_t seen so far."""
 
     def __init__(self, num_envs, gamma):
         self.gamma = gamma
@@ -756,7 +756,7 @@ def seeded_device(args):
     torch.backends.cudnn.deterministic = args.torch_deterministic
     if args.torch_threads > 0:
         torch.set_num_threads(args.torch_threads)
-    torch.distributions.Distribution.set_default_validate_args(False)  # its checks: ~30% of a forward
+    torch.distributions.Distribution.set_default_validate_args(False)  # checks slow these small forwards
     return torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
 

@@ -23,7 +23,7 @@ as the thesis's and RAPID's code). RAPID's original PPO: --num-envs 1 --num-step
 --num-minibatches 4 --learning-rate 1e-4
 
 Usage:  python ppo_rapid_bebold.py --env MiniGrid-MultiRoom-N7-S8-v0
-Docs:   docs/rapid_bebold.md. The appendix: the BC ratio schedule, envs, checks, checkpoints, logging.
+Docs:   docs/rapid_bebold.md. The appendix: checks, the BC ratio schedule, envs, checkpoints, logging.
 """
 
 import difflib
@@ -75,7 +75,7 @@ class Args:
     adam_eps: float = 1e-5  # epsilon of Adam
     gamma: float = 0.99  # the discount factor gamma
     gae_lambda: float = 0.95  # the lambda of the generalized advantage estimation
-    num_minibatches: int = 16  # minibatches per epoch (must divide num_envs * num_steps: 16 of 128)
+    num_minibatches: int = 16  # minibatches per epoch (must divide num_envs * num_steps; 16 of 128)
     update_epochs: int = 4  # the K epochs to update the policy
     norm_adv: bool = True  # if toggled, advantages are normalised per minibatch
     clip_coef: float = 0.2  # the surrogate clipping coefficient
@@ -548,7 +548,7 @@ def train(args):
                       xi=totals["offpolicy"] / max(run.update, 1), parameters=network_parameters(agent))
 
 
-# ===== Appendix (skip on first reading): the BC ratio schedule, buffer diagnostics, envs, checks, logging
+# ===== Appendix (skip on first reading): checks, the BC ratio schedule, buffer diagnostics, envs, logging
 def check_args(args):
     check_common_args(args)
     if args.num_levels < 0:
@@ -866,7 +866,7 @@ def seeded_device(args):
     torch.backends.cudnn.deterministic = args.torch_deterministic
     if args.torch_threads > 0:
         torch.set_num_threads(args.torch_threads)
-    torch.distributions.Distribution.set_default_validate_args(False)  # its checks: ~30% of a forward
+    torch.distributions.Distribution.set_default_validate_args(False)  # checks slow these small forwards
     return torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
 

@@ -19,7 +19,7 @@ thesis's code (the why in docs/ride.md): the bonus is normalised by Eq. 3.6 by d
 has none; --no-int-reward-norm); the embedding's input is scaled to [0, 1].
 
 Usage:  python ppo_ride.py --env MiniGrid-KeyCorridorS3R3-v0
-Docs:   docs/ride.md. The appendix: envs, beta schedules, running statistics, checks, checkpoints, logging.
+Docs:   docs/ride.md. The appendix: checks, envs, beta schedules, running statistics, checkpoints, logging.
 """
 
 import difflib
@@ -72,7 +72,7 @@ class Args:
     adam_eps: float = 1e-8  # epsilon of Adam
     gamma: float = 0.99  # the discount factor gamma
     gae_lambda: float = 0.95  # the lambda of the generalized advantage estimation
-    num_minibatches: int = 8  # minibatches per epoch (must divide num_envs * num_steps: 8 of 256)
+    num_minibatches: int = 8  # minibatches per epoch (must divide num_envs * num_steps; 8 of 256)
     update_epochs: int = 4  # the K epochs to update the policy
     norm_adv: bool = False  # normalise advantages per minibatch (off: the thesis's ch. 4; CleanRL: on)
     clip_coef: float = 0.2  # the surrogate clipping coefficient
@@ -329,7 +329,8 @@ def dynamics_update(dynamics, optimizer, args, obs, next_obs, actions):
 # Intrinsic motivation: RIDE ---------------------------------------------------------------------
 def ride_bonus(dynamics, obs, next_obs, actions):
     """RIDE: r_int = ||phi(s') - phi(s)||_2 (Eq. 4.3), the embedding's change; the loop multiplies
-    it by the episodic factor (default ep: 1/sqrt(N_ep(s')), Eq. 4.4)."""
+    it by the episodic factor (default ep: 1/sqrt(N_ep(s')), Eq. 4.4). actions: unused (ICM's
+    icm_bonus needs them; the two share one signature)."""
     phi, phi_next = dynamics.phi(obs), dynamics.phi(next_obs)
     return torch.linalg.vector_norm(phi_next - phi, dim=1)
 
@@ -404,7 +405,7 @@ def train(args):
                                                 "episodic_scaling", "count_key", "int_reward_norm"))
     device = seeded_device(args)  # seeds python, numpy and torch (ppo.py's preamble)
 
-    envs = make_envs(args, run_dir)  # 16 envs in this process; obs: the 7x7x3 view's raw codes
+    envs = make_envs(args, run_dir)  # --num-envs envs in this process; obs: the 7x7x3 view's raw codes
     obs_shape = envs.single_observation_space.shape
     N, T = args.num_envs, args.num_steps
     batch_size = N * T
@@ -419,9 +420,9 @@ def train(args):
     im_optimizer = torch.optim.Adam(dynamics.parameters(), lr=args.im_learning_rate)
     return_norm = IntrinsicReturnNorm(N, args.gamma)  # Eq. 3.6, with --int-reward-norm
     episodic = EpisodicScale(N, args.episodic_scaling)
-    adaptive = AdaptiveBeta(args.beta, N, args.adaptive_window)
+    adaptive = AdaptiveBeta(args.beta, N, args.adaptive_window)  # used by --beta-schedule adaptive
     env_betas = ngu_betas(args.beta, N, args.beta_decay_smoothness) if ngu else None
-    # NGU's network sees beta_i / beta in [0, 1], so its input scale does not depend on beta.
+    # NGU: env i's fixed beta_i (the last env's 0); the network sees beta_i / beta, in [0, 1]
     ngu_input = torch.as_tensor(env_betas / max(args.beta, 1e-12), device=device)[:, None] if ngu else None
 
     # Run: logging, checkpoints, signals; with --resume it restores these objects and the RNGs
@@ -541,7 +542,7 @@ def train(args):
     return run.finish(policy, device, parameters=parameters)
 
 
-# ===== Appendix (skip on first reading): envs, beta schedules, running stats, checks, checkpoints, logging
+# ===== Appendix (skip on first reading): checks, envs, beta schedules, running stats, checkpoints, logging
 def check_args(args):
     check_common_args(args)
     if args.beta_decay_smoothness <= 0:
@@ -732,8 +733,8 @@ class RunningMeanStd:
 
 class IntrinsicReturnNorm:
     """Eq. 3.6: r_int / sigma(G_int). G_int is the discounted intrinsic return run forward in time
-    in each env, G_t = gamma * G_{t-1} + r_t, never reset (the intrinsic stream is not episodic,
-    as in OpenAI's RND); sigma is the running std of every G_t seen so far."""
+    in each env, G_t = gamma * G_{t-1} + r_t, never reset at episode ends (as OpenAI's RND's reward
+    filter; the advantages still stop there); sigma is the running std of every G_t seen so far."""
 
     def __init__(self, num_envs, gamma):
         self.gamma = gamma
@@ -857,7 +858,7 @@ def seeded_device(args):
     torch.backends.cudnn.deterministic = args.torch_deterministic
     if args.torch_threads > 0:
         torch.set_num_threads(args.torch_threads)
-    torch.distributions.Distribution.set_default_validate_args(False)  # its checks: ~30% of a forward
+    torch.distributions.Distribution.set_default_validate_args(False)  # checks slow these small forwards
     return torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
 

@@ -702,3 +702,24 @@ def test_rnd_features_sets_the_embedding_size(features):
         assert model.target(torch.rand(3, 1, 42, 42)).shape == (3, features)
         assert model.predictor(torch.rand(3, 1, 42, 42)).shape == (3, features)
     assert rnd.bonus(0, np.random.rand(3, 1, 42, 42).astype(np.float32)).shape == (3,)
+
+
+def test_value_difference_map_is_critic_0_minus_critic_1_on_both_agents_states():
+    """Fig. 3.1b: at every cell a rollout visited, V_ext of the skilled agent's critic minus the
+    non-skilled one's, on the states of both agents' rollouts (here critics that output 2 and 0.5)."""
+    torch.manual_seed(0)
+    actors = [ph.Actor(n) for n in (ph.N_UNION, ph.N_UNION - 1)]
+    critics = [ph.Critic("independent", recurrent=False) for _ in range(2)]
+    for critic, v in zip(critics, (2.0, 0.5)):
+        nn = torch.nn
+        nn.init.zeros_(critic.ext.weight)
+        nn.init.constant_(critic.ext.bias, v)
+    T, N = 3, 2
+    buf = [{"obs": np.random.rand(T, N, 4, 42, 42).astype(np.float32), "act": np.zeros((T, N), np.int64),
+            "start": np.zeros((T, N), np.float32), "lstm0": None,
+            "cells": np.array([[[1, 1], [2, 3]]] * T) + k} for k in range(2)]
+    maps = ph.FigureMaps()
+    maps.add_value_differences(actors, critics, buf)
+    assert maps.vdiff_n[1, 1] == T and maps.vdiff_n[2, 2] == T and maps.vdiff_n[3, 4] == T  # each agent's cells
+    assert maps.vdiff_sum[1, 1] == pytest.approx(1.5 * T) and maps.vdiff_sum[3, 4] == pytest.approx(1.5 * T)
+    assert maps.vdiff_n.sum() == 2 * T * N
