@@ -15,7 +15,8 @@ when it ends; after the PPO update the dynamics take --im-epochs steps on the wh
 their own Adam. One value head, one GAE (Eq. 2.18). --int-reward-norm divides by sigma(G_int)
 (Eq. 3.6); off, as the thesis's code (docs/icm.md says what it measured).
 
-PPO defaults are ppo_counts.py's (the thesis's ch. 4 values but c1).
+PPO defaults are ppo_counts.py's (the thesis's ch. 4 values but c1). The thesis's ch. 4 setting
+(the grids'): --im-thesis-nets --vf-coef 0.5
 
 Usage:  python ppo_icm.py --env MiniGrid-MultiRoom-N7-S4-v0 --episodic-scaling first
 Docs:   docs/icm.md. The appendix: checks, envs, running statistics, checkpoints, signals, logging.

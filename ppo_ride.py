@@ -16,7 +16,9 @@ dynamics take --im-epochs steps on the whole rollout with their own Adam. One va
 
 PPO defaults are ppo_counts.py's (the thesis's ch. 4 values but c1). Where this file differs from the
 thesis's code (the why in docs/ride.md): the bonus is normalised by Eq. 3.6 by default (that code
-has none; --no-int-reward-norm); the embedding's input is scaled to [0, 1].
+has none; --no-int-reward-norm); the embedding's input is scaled to [0, 1]. The thesis's ch. 4
+setting (the grids'): --no-int-reward-norm --im-thesis-nets --vf-coef 0.5 (with the adaptive beta
+also --adaptive-raw-bonus)
 
 Usage:  python ppo_ride.py --env MiniGrid-KeyCorridorS3R3-v0
 Docs:   docs/ride.md. The appendix: checks, envs, beta schedules, running statistics, checkpoints, logging.

@@ -18,7 +18,8 @@ the whole rollout with its own Adam. One value head, one GAE (Eq. 2.18).
 PPO defaults are ppo_counts.py's (the thesis's ch. 4 values but c1). Where this file differs from the
 thesis's code (the why in docs/rnd.md): Eq. 3.7 and Eq. 3.6 are on by default (its ch. 4 runs use
 raw bonuses: --no-rnd-obs-norm --no-int-reward-norm); the bonus is the mean squared error over
-the D features, as that code (RIDE and NovelD take an L2 norm).
+the D features, as that code (RIDE and NovelD take an L2 norm). The thesis's ch. 4 setting (the
+grids'): --no-rnd-obs-norm --no-int-reward-norm --im-thesis-nets --vf-coef 0.5
 
 Usage:  python ppo_rnd.py --env MiniGrid-MultiRoom-N7-S4-v0 --episodic-scaling first
 Docs:   docs/rnd.md. The appendix: checks, envs, the beta schedules, running statistics, checkpoints, logging.

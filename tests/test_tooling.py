@@ -363,3 +363,27 @@ def test_table33_reads_hetero_runs_beside_the_thesis(tmp_path, capsys):
     assert png.stat().st_size > 10_000
     with pytest.raises(SystemExit):
         table33.main([str(tmp_path / "nothing")])
+
+
+@pytest.mark.parametrize("script", ["ppo_rnd.py", "ppo_ride.py", "ppo_icm.py"])
+def test_the_docstrings_thesis_setting_is_what_the_chapter_4_grids_run(script):
+    """The thesis's setting is one command away: the flags a script's docstring names for it are in
+    every chapter 4 grid experiment of that script."""
+    import re
+
+    doc = open(os.path.join(ROOT, script)).read().split('"""')[1]
+    text = " ".join(doc.split())
+    m = re.search(r"The thesis's ch\. 4 setting \(the grids'\): ((?:--[\w-]+(?: [\d.]+)? ?)+)", text)
+    assert m, f"{script}: no line naming the thesis's ch. 4 setting"
+    named = m.group(1).split()
+    seen = 0
+    for grid in ("ch4_scaling", "ch4_beta", "ch4_networks"):
+        for e in json.load(open(os.path.join(ROOT, "benchmarks", "grids", f"{grid}.json")))["experiments"]:
+            if e["script"] == script:
+                seen += 1
+                flags = " ".join(e["flags"])
+                for i, flag in enumerate(named):
+                    if flag.startswith("--"):
+                        value = named[i + 1] if i + 1 < len(named) and not named[i + 1].startswith("--") else None
+                        assert (f"{flag} {value}" if value else flag) in flags, (grid, e["label"], flag)
+    assert seen >= 3
