@@ -387,3 +387,44 @@ def test_the_docstrings_thesis_setting_is_what_the_chapter_4_grids_run(script):
                         value = named[i + 1] if i + 1 < len(named) and not named[i + 1].startswith("--") else None
                         assert (f"{flag} {value}" if value else flag) in flags, (grid, e["label"], flag)
     assert seen >= 3
+
+
+def test_table33_runs_script_runs_each_config_once_and_resumes(tmp_path):
+    """benchmarks/table33_runs.sh with a stand-in python: both configs start with the thesis's
+    Setup 3 flags; launched again, a finished run is skipped and an interrupted one resumes."""
+    import shlex
+    import stat
+
+    import ppo_hetero_centralized as ph
+
+    log = tmp_path / "calls.txt"
+    stub = tmp_path / "bin" / "python"
+    stub.parent.mkdir()
+    stub.write_text(f"""#!/bin/bash
+echo "$@" >> {log}
+name=$(echo "$@" | sed -E 's/.*--run-name ([^ ]+).*/\\1/')
+mkdir -p runs/$name && echo '{{"interrupted": false}}' > runs/$name/summary.json
+""")
+    stub.chmod(stub.stat().st_mode | stat.S_IEXEC)
+    work = tmp_path / "work"
+    work.mkdir()
+    env = {**os.environ, "PATH": f"{stub.parent}:{os.environ['PATH']}"}
+    script = os.path.join(ROOT, "benchmarks", "table33_runs.sh")
+    run = lambda: subprocess.run(["bash", script, str(work)], env=env, capture_output=True, text=True, timeout=60)
+    assert run().returncode == 0
+    calls = log.read_text().splitlines()
+    assert [c.split("--config ")[1].split()[0] for c in calls] == ["CC_CC_sh_action_filter", "IC_IC"]
+    for call in calls:
+        argv = shlex.split(call)[1:]
+        assert argv[argv.index("--setup") + 1] == "3" and "--save-model" in argv and "--resume" not in argv
+        args = ph.tyro.cli(ph.Args, args=argv)  # the script's own parser takes every flag
+        assert args.total_episodes == 2500 and args.run_name.startswith("table33/")
+    # IC_IC was interrupted after a checkpoint: only it runs again, from that checkpoint
+    ic = work / "runs" / "table33" / "IC_IC__seed1"
+    (ic / "summary.json").write_text('{"interrupted": true}')
+    (ic / "checkpoint.pt").write_text("")
+    log.write_text("")
+    out = run()
+    assert out.returncode == 0 and "skip CC_CC_sh_action_filter" in out.stdout
+    (again,) = log.read_text().splitlines()
+    assert "--config IC_IC" in again and f"--resume runs/table33/IC_IC__seed1/checkpoint.pt" in again
