@@ -414,11 +414,11 @@ mkdir -p runs/$name && echo '{{"interrupted": false}}' > runs/$name/summary.json
     assert run().returncode == 0
     calls = log.read_text().splitlines()
     assert [c.split("--config ")[1].split()[0] for c in calls] == ["CC_CC_sh_action_filter", "IC_IC"]
-    for call in calls:
+    for call, episodes in zip(calls, (2500, 1500)):
         argv = shlex.split(call)[1:]
         assert argv[argv.index("--setup") + 1] == "3" and "--save-model" in argv and "--resume" not in argv
         args = ph.tyro.cli(ph.Args, args=argv)  # the script's own parser takes every flag
-        assert args.total_episodes == 2500 and args.run_name.startswith("table33/")
+        assert args.total_episodes == episodes and args.run_name.startswith("table33/")
     # IC_IC was interrupted after a checkpoint: only it runs again, from that checkpoint
     ic = work / "runs" / "table33" / "IC_IC__seed1"
     (ic / "summary.json").write_text('{"interrupted": true}')
