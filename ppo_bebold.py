@@ -322,7 +322,7 @@ def train(args):
     trunc_value_buf = np.zeros((T, N), dtype=np.float32)  # V(real last obs) of truncated steps
 
     # A resumed run starts new episodes on new levels (episodes in flight are not saved).
-    next_obs, infos = envs.reset(seed=env_seeds(args.seed, N, offset=7919 * update))  # 7919, prime: no repeat
+    next_obs, infos = envs.reset(seed=env_seeds(args.seed, N, offset=7919 * update))  # new levels on resume
     for i, key in enumerate(state_keys(args, next_obs, [None] * N, infos)):
         bebold.start(i, key)  # BeBold counts the first state of every episode (s_t of its first step)
     while update < num_updates and not run.stop:

@@ -442,7 +442,7 @@ def train(args):
     discounted = DiscountedReturns(N, args.gamma)  # logging only (appendix)
 
     # A resumed run starts new episodes on new levels (episodes in flight are not saved).
-    next_obs, infos = envs.reset(seed=env_seeds(args.seed, N, offset=7919 * update))  # 7919, prime: no repeat
+    next_obs, infos = envs.reset(seed=env_seeds(args.seed, N, offset=7919 * update))  # new levels on resume
     ep_level[:] = infos["level"]
     if bonus is not None:  # every --im counts each episode's s_0 (BeBold needs N(s_t) of its first step)
         for i, key in enumerate(state_keys(args, next_obs, [None] * N, infos)):
