@@ -123,6 +123,8 @@ def test_hetero_restore_loads_everything_its_checkpoint_holds(extra, tmp_path, m
     def restore_then_compare(ckpt, saved):
         out = real(ckpt, saved)
         again = ph.checkpoint_state(types.SimpleNamespace(**ckpt["args"]), ckpt["update"], ckpt["global_step"], saved)
+        # everything train hands over is in the checkpoint (so the round trip below covers it all)
+        assert set(again) == set(saved) | {"args", "update", "global_step", "rng"}
         checked.append(same_state(ph._from_safe(ph._to_safe(again)), ckpt))
         return out
 

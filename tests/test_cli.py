@@ -186,3 +186,10 @@ def test_torch_threads_are_what_the_run_asks(threads, expected, tmp_path, monkey
     assert isinstance(run_main(SMALL + ["--torch-threads", threads]), dict)
     assert calls == expected
     assert pc.Args().torch_threads == 1
+
+
+@pytest.mark.parametrize("deterministic", [True, False])
+def test_seeded_device_sets_cudnn_determinism_as_asked(deterministic, monkeypatch):
+    monkeypatch.setattr(torch.backends.cudnn, "deterministic", not deterministic)
+    device = pc.seeded_device(pc.Args(torch_deterministic=deterministic, torch_threads=0))
+    assert torch.backends.cudnn.deterministic is deterministic and device.type in ("cpu", "cuda")

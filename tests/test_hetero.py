@@ -723,3 +723,46 @@ def test_value_difference_map_is_critic_0_minus_critic_1_on_both_agents_states()
     assert maps.vdiff_n[1, 1] == T and maps.vdiff_n[2, 2] == T and maps.vdiff_n[3, 4] == T  # each agent's cells
     assert maps.vdiff_sum[1, 1] == pytest.approx(1.5 * T) and maps.vdiff_sum[3, 4] == pytest.approx(1.5 * T)
     assert maps.vdiff_n.sum() == 2 * T * N
+
+
+@pytest.mark.parametrize("threads, expected", [(None, [1]), ("0", [])], ids=["default 1", "torch's own"])
+def test_hetero_torch_threads_are_what_the_run_asks(threads, expected, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    calls = []
+    monkeypatch.setattr(torch, "set_num_threads", calls.append)
+    extra = [] if threads is None else ["--torch-threads", threads]
+    assert isinstance(run_main(ph, TINY + ["--map-dir", str(tmp_path / "maps")] + extra), dict)
+    assert calls == expected
+
+
+def test_summary_sps_counts_only_this_stretch_of_a_resumed_run(tmp_path, monkeypatch):
+    """write_summary: SPS is both agents' steps since the (re)start over the wall time."""
+    monkeypatch.setattr(ph.time, "time", lambda: 101.0)
+    args = ph.resolve_args(ph.Args(setup=1))
+    trackers = [ph.AgentTracker() for _ in ph.AGENTS]
+    clock = {"start_step": 32, "start": 100.0, "rollout": 0.25, "learn": 0.5}
+    summary = ph.write_summary(args, str(tmp_path), 64, 4, False, clock, trackers)
+    assert summary["SPS"] == pytest.approx(64.0) and summary["agent_steps_total"] == 128
+    assert summary["wall_time_s"] == pytest.approx(1.0) and summary["wall_time_learn_s"] == 0.5
+    assert json.loads((tmp_path / "summary.json").read_text())["SPS"] == pytest.approx(64.0)
+
+
+def test_value_difference_map_gives_another_agents_critic_a_blank_lstm_state():
+    """With recurrent critics (Setup 3), critic j runs agent k's rollout from that rollout's saved
+    LSTM state if it is agent k's own critic, from a blank one otherwise."""
+    torch.manual_seed(0)
+    actors = [ph.Actor(n) for n in (ph.N_UNION, ph.N_UNION - 1)]
+    critics = [ph.Critic("independent", recurrent=True) for _ in range(2)]
+    T, N = 2, 2
+    lstm0 = (torch.randn(1, N, 128), torch.randn(1, N, 128))  # far from a blank state
+    buf = [{"obs": np.random.rand(T, N, 4, 42, 42).astype(np.float32), "act": np.zeros((T, N), np.int64),
+            "start": np.zeros((T, N), np.float32), "lstm0": lstm0,
+            "cells": np.array([[[1, 1], [2, 3]]] * T) + 2 * k} for k in range(2)]
+    maps = ph.FigureMaps()
+    maps.add_value_differences(actors, critics, buf)
+    with torch.no_grad():
+        for k in range(2):
+            v = [ph.critic_values(critics[j], buf[k], None, j, lstm0 if j == k else critics[j].initial_state(N))[0]
+                 for j in range(2)]
+            expected = (v[0] - v[1]).numpy()
+            assert maps.vdiff_sum[1 + 2 * k, 1 + 2 * k] == pytest.approx(expected[:, 0].sum(), abs=1e-5)

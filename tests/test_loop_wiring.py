@@ -159,8 +159,9 @@ BEBOLD_0 = [0, 0, 0, 0, 1 / 2 - 1 / 3, 0, 0, 1 / 3 - 1 / 5, 0, 0, 1 / 4 - 1 / 7,
 BEBOLD_1 = [0, 1 / 2, 2 / 3, 3 / 4, 4 / 5, 5 / 6, 6 / 7, 7 / 8, 8 / 9, 9 / 10, 10 / 11, 11 / 12]
 
 
-@pytest.mark.parametrize("module, extra", [(pb, {}), (pb, {"count_key": "grid"}), (pr, {"im": "bebold"})],
-                         ids=["bebold", "bebold-grid", "rapid"])
+@pytest.mark.parametrize("module, extra", [(pb, {}), (pb, {"count_key": "grid"}), (pr, {"im": "bebold"}),
+                                           (pr, {"im": "bebold", "count_key": "grid"})],
+                         ids=["bebold", "bebold-grid", "rapid", "rapid-grid"])
 def test_bebold_bonus_from_s_to_the_real_next_observation(module, extra, monkeypatch, tmp_path):
     monkeypatch.chdir(tmp_path)
     scripts = Scripts(module, monkeypatch, [ENV0, ENV1_NEW])

@@ -77,6 +77,20 @@ def test_buffer_state_round_trips():
     other = pr.RankingBuffer(4, (1, 1, 1), (1.0, 0.1, 0.001))
     other.load_state_dict(buf.state_dict())
     assert other.actions.tolist() == [0, 1, 2] and other.episode_score_parts() == buf.episode_score_parts()
+    # and it goes on as the buffer would have: an episode that revisits stored observations
+    for b in (buf, other):
+        b.add(obs(2, 3, 4), [0, 0, 0], ext_return=0.9)
+        b.rank()
+    assert other.episode_score_parts() == buf.episode_score_parts()
+    assert other.obs.tolist() == buf.obs.tolist() and other.next_episode == buf.next_episode == 2
+
+
+def test_a_resumed_ratio_schedule_carries_its_credit():
+    s = pr.BCSchedule("ratio", "4:1")
+    first = [s(0) for _ in range(2)]
+    resumed = pr.BCSchedule("ratio", "4:1")
+    resumed.load_state_dict(s.state_dict())
+    assert first + [resumed(0) for _ in range(2)] == [0, 0, 0, 1]
 
 
 def test_episode_schedule_is_one_off_policy_update_per_finished_episode():

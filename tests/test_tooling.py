@@ -355,11 +355,18 @@ def test_table33_reads_hetero_runs_beside_the_thesis(tmp_path, capsys):
         "interrupted": False,
         "skilled": {"episodes_to_90_success": None, "episodes_to_80_success_opt": None, "steps_to_goal": 1200.0},
         "non_skilled": {"episodes_to_90_success": 2, "steps_to_goal": 999.0}})
+    # an interrupted run's summary is not the end: it is read from metrics.jsonl, as a running one;
+    # a window of exactly 100 episodes counts
+    stopped = run("stopped", "CC_IC", [r(99, 0.95, 0.0, 99, 0.1), r(100, 0.9, 0.0, 100, 0.2)], summary={
+        "interrupted": True,
+        "skilled": {"episodes_to_90_success": 7, "episodes_to_80_success_opt": 7, "steps_to_goal": 1.0},
+        "non_skilled": {"episodes_to_90_success": 7, "steps_to_goal": 1.0}})
     png = tmp_path / "plots" / "t.png"
-    lines = table33.main([running, done, "--out", str(png)])
+    lines = table33.main([running, done, stopped, "--out", str(png)])
     assert lines[2] == "| CC_CC_sh_action_filter (running) | 150 | 120 | > 150 | 420.5 | 480.2 |"
     assert lines[3].startswith("| CC_CC_sh_action_filter, thesis | 1208 | 858 | 2378 |")
     assert lines[4] == "| IC_IC | > 300 | 2 | > 300 | 1200.0 | 999.0 |"
+    assert lines[6] == "| CC_IC (running) | 100 | > 100 | > 100 | - | 500.0 |"
     assert png.stat().st_size > 10_000
     with pytest.raises(SystemExit):
         table33.main([str(tmp_path / "nothing")])
@@ -428,3 +435,13 @@ mkdir -p runs/$name && echo '{{"interrupted": false}}' > runs/$name/summary.json
     assert out.returncode == 0 and "skip CC_CC_sh_action_filter" in out.stdout
     (again,) = log.read_text().splitlines()
     assert "--config IC_IC" in again and f"--resume runs/table33/IC_IC__seed1/checkpoint.pt" in again
+    # the centralized run interrupted, IC_IC never started: each config gets its own resume or none
+    cc = work / "runs" / "table33" / "CC_CC_sh_action_filter__seed1"
+    (cc / "summary.json").write_text('{"interrupted": true}')
+    (cc / "checkpoint.pt").write_text("")
+    shutil.rmtree(ic)
+    log.write_text("")
+    assert run().returncode == 0
+    first, second = log.read_text().splitlines()
+    assert "--resume runs/table33/CC_CC_sh_action_filter__seed1/checkpoint.pt" in first
+    assert "--config IC_IC" in second and "--resume" not in second
