@@ -445,3 +445,44 @@ mkdir -p runs/$name && echo '{{"interrupted": false}}' > runs/$name/summary.json
     first, second = log.read_text().splitlines()
     assert "--resume runs/table33/CC_CC_sh_action_filter__seed1/checkpoint.pt" in first
     assert "--config IC_IC" in second and "--resume" not in second
+
+
+def test_carry_runs_keeps_the_checkpoints_of_unfinished_runs_only(tmp_path):
+    """benchmarks/carry_runs.py: pack, then unpack on a "new machine": every run's results come
+    back byte for byte, the unfinished run's checkpoint too, the finished run's checkpoint, its
+    videos and a half-written file do not; an archive with a path outside runs/ is refused."""
+    import tarfile
+
+    script = os.path.join(ROOT, "benchmarks", "carry_runs.py")
+    old, new = tmp_path / "old", tmp_path / "new"
+    done, going = old / "runs" / "g" / "A" / "env__seed1", old / "runs" / "table33" / "CC__seed1"
+    optimal = old / "runs" / "g" / "A" / "env__seed2"  # stopped by run_grid at the optimal return
+    for d, summary in ((done, '{"interrupted": false}'), (going, '{"interrupted": true}'),
+                       (optimal, '{"interrupted": true}')):
+        (d / "videos").mkdir(parents=True)
+        (d / "videos" / "ep0.mp4").write_bytes(b"\0" * 10)
+        (d / "config.json").write_text("{}")
+        (d / "summary.json").write_text(summary)
+        (d / "metrics.jsonl").write_text('{"global_step": 1}\n' * 3)
+        (d / "checkpoint.pt").write_bytes(os.urandom(64))
+        (d / "checkpoint.pt.tmp").write_bytes(b"half")
+    (optimal / "stopped_at_optimal").write_text("")
+    (old / "runs" / "stray.txt").write_text("not a run")
+    archive = str(tmp_path / "carry" / "runs.tar.gz")
+    run = lambda *a: subprocess.run([sys.executable, script, *a], capture_output=True, text=True, timeout=60)
+    out = run("pack", archive, "--workdir", str(old))
+    assert out.returncode == 0 and "3 runs, 11 files" in out.stdout
+    new.mkdir()
+    assert run("unpack", archive, "--workdir", str(new)).returncode == 0
+    carried = sorted(str(p.relative_to(new)) for p in new.rglob("*") if p.is_file())
+    expect = [f"{d.relative_to(old)}/{n}" for d in (done, going, optimal)
+              for n in ("config.json", "metrics.jsonl", "summary.json")]
+    expect += [f"{going.relative_to(old)}/checkpoint.pt", f"{optimal.relative_to(old)}/stopped_at_optimal"]
+    assert carried == sorted(expect)
+    for path in carried:
+        assert (new / path).read_bytes() == (old / path).read_bytes()
+    with tarfile.open(tmp_path / "bad.tar.gz", "w:gz") as tar:
+        tar.add(done / "config.json", arcname="ppo_counts.py")
+    out = run("unpack", str(tmp_path / "bad.tar.gz"), "--workdir", str(tmp_path / "x"))
+    assert out.returncode != 0 and "outside runs/" in out.stderr and not (tmp_path / "x").exists()
+    assert run("pack", archive, "--workdir", str(tmp_path / "x")).returncode != 0  # no runs: an error
