@@ -3,14 +3,20 @@ tests/golden/ line for line (a refactor that changes no number passes; a change 
 purpose re-records the files it changes and says why in its commit).
 
 Recorded with `python tests/test_golden.py --record [NAME ...]` (single-process loop, one torch
-thread). ppo_hetero_centralized logs charts/SPS in its metrics lines: that key is left out of
-the comparison; every other key must be equal to the bit.
+thread) into tests/golden/{CPU}/, CPU the SIMD level torch's kernels use here
+(torch.backends.cpu.get_cpu_capability(): AVX512, AVX2, ...): the same code gives other last bits
+with other kernels. On a CPU with its own recorded set every key must be equal to the bit; on
+another the numbers must agree to float rounding (rel. 1e-4, abs. 1e-6) with a recorded set, and
+counters and strings exactly. ppo_hetero_centralized logs charts/SPS in its metrics lines: that
+key is left out of the comparison.
 """
 import json
+import math
 import os
 import sys
 
 import pytest
+import torch
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
@@ -50,6 +56,8 @@ GOLDEN = {
                                                               "--curiosity-type", "rnd"]),
 }
 UNTIMED_OUT = {"charts/SPS"}  # wall-clock figures that hetero logs with its metrics
+GOLDEN_DIR = os.path.join(HERE, "golden")
+CPU = torch.backends.cpu.get_cpu_capability()
 
 
 def run(name, workdir, map_dir):
@@ -73,15 +81,53 @@ def comparable(text):
     return [{k: v for k, v in json.loads(line).items() if k not in UNTIMED_OUT} for line in text.splitlines()]
 
 
+def close(a, b):
+    """Equal, or both floats equal to rounding (NaN equals NaN)."""
+    if isinstance(a, float) and isinstance(b, float):
+        return (math.isnan(a) and math.isnan(b)) or math.isclose(a, b, rel_tol=1e-4, abs_tol=1e-6)
+    return type(a) is type(b) and a == b
+
+
+def rounding_apart(got, recorded):
+    got, recorded = comparable(got), comparable(recorded)
+    return len(got) == len(recorded) and all(
+        g.keys() == r.keys() and all(close(g[k], r[k]) for k in g) for g, r in zip(got, recorded))
+
+
+def recorded_sets():
+    return sorted(d for d in os.listdir(GOLDEN_DIR) if os.path.isdir(os.path.join(GOLDEN_DIR, d)))
+
+
 @pytest.mark.parametrize("name", sorted(GOLDEN))
 def test_metrics_match_the_recorded_run(name, tmp_path):
-    with open(os.path.join(HERE, "golden", f"{name}.jsonl")) as f:
-        recorded = f.read()
     got = run(name, str(tmp_path), str(tmp_path / "maps"))
-    if GOLDEN[name][0] == "ppo_hetero_centralized":
-        assert comparable(got) == comparable(recorded)
-    else:
-        assert got == recorded  # byte for byte
+    own = os.path.join(GOLDEN_DIR, CPU, f"{name}.jsonl")
+    if os.path.isfile(own):  # recorded with this CPU's kernels: equal to the bit
+        with open(own) as f:
+            recorded = f.read()
+        if GOLDEN[name][0] == "ppo_hetero_centralized":
+            assert comparable(got) == comparable(recorded)
+        else:
+            assert got == recorded  # byte for byte
+        return
+    others = []
+    for cpu in recorded_sets():
+        with open(os.path.join(GOLDEN_DIR, cpu, f"{name}.jsonl")) as f:
+            others.append(f.read())
+    assert others, f"no recorded set for {name}"
+    assert any(rounding_apart(got, recorded) for recorded in others), f"{name}: not the recorded numbers"
+
+
+def test_rounding_apart_tells_rounding_from_a_change():
+    line = {"global_step": 128, "update": 1, "losses/value_loss": 0.0028828177601099014,
+            "charts/episodic_return": math.nan}
+    text = lambda **changes: json.dumps({**line, **changes}) + "\n"
+    # the value loss of counts_ep_adaptive's first update with AVX2 and with AVX512 kernels
+    assert rounding_apart(text(), text(**{"losses/value_loss": 0.0028828103095293045}))
+    assert not rounding_apart(text(), text(**{"losses/value_loss": 0.00289}))
+    assert not rounding_apart(text(), text(update=2))
+    assert not rounding_apart(text(), text(**{"charts/episodic_return": 0.5}))
+    assert not rounding_apart(text(), text() + text())
 
 
 if __name__ == "__main__":
@@ -89,10 +135,10 @@ if __name__ == "__main__":
 
     assert sys.argv[1:2] == ["--record"], "usage: python tests/test_golden.py --record [NAME ...]"
     os.environ.setdefault("WANDB_MODE", "offline")
-    os.makedirs(os.path.join(HERE, "golden"), exist_ok=True)
+    os.makedirs(os.path.join(GOLDEN_DIR, CPU), exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
         for name in sys.argv[2:] or sorted(GOLDEN):
             text = run(name, tmp, os.path.join(tmp, "maps"))
-            with open(os.path.join(HERE, "golden", f"{name}.jsonl"), "w") as f:
+            with open(os.path.join(GOLDEN_DIR, CPU, f"{name}.jsonl"), "w") as f:
                 f.write(text)
-            print(f"recorded {name}: {len(text.splitlines())} lines")
+            print(f"recorded {name} ({CPU}): {len(text.splitlines())} lines")

@@ -90,15 +90,17 @@ def test_clipped_surrogate_and_its_statistics(clip_coef):
 
 @pytest.mark.parametrize("clip_vloss", [False, True])
 def test_value_loss_and_its_clipped_form(clip_vloss):
-    agent, b, args = setup(clip_vloss=clip_vloss, clip_coef=0.3)
+    # clip 0.25, not 0.3: RATIOS holds 0.7 and 1.3, where the surrogate's clip would sit on the
+    # boundary and the last bit of exp() (other on AVX2 and AVX512 kernels) decide its gradient
+    agent, b, args = setup(clip_vloss=clip_vloss, clip_coef=0.25)
     opt = RecordingSGD(agent.parameters())
     stats = pc.ppo_update(agent, opt, args, b, "cpu")
     with torch.no_grad():
         _, v = agent(b["obs"])
     R, V_old = b["returns"], b["values"]
     unclipped = (v - R) ** 2
-    if clip_vloss:  # V_old is 0.5 ... -0.5 off V: the clip binds on the rows more than 0.3 away
-        expected = torch.maximum(unclipped, (V_old + torch.clamp(v - V_old, -0.3, 0.3) - R) ** 2).mean()
+    if clip_vloss:  # V_old is 0.5 ... -0.5 off V: the clip binds on the rows more than 0.25 away
+        expected = torch.maximum(unclipped, (V_old + torch.clamp(v - V_old, -0.25, 0.25) - R) ** 2).mean()
         assert expected > unclipped.mean() + 1e-3
     else:
         expected = unclipped.mean()
