@@ -133,11 +133,11 @@ def main(argv=None):
     p.add_argument("--scripts", nargs="+", default=["ppo_counts"], choices=MINIGRID_SCRIPTS)
     p.add_argument("--frames", type=int, default=204_800)
     p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--quick", action="store_true", help="one repeat of 20,480 frames")
+    p.add_argument("--quick", action="store_true", help="one repeat of 4,096 frames (a smoke check)")
     p.add_argument("--profile", action="store_true", help="where the time of one run of the first script goes")
     a = p.parse_args(argv)
     if a.quick:
-        a.frames, a.repeats = 20_480, 1
+        a.frames, a.repeats = 4_096, 1
     if a.profile:
         return profile(a.scripts[0], a.env_id, a.frames)
     can_pin = shutil.which("taskset") is not None

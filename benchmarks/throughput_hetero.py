@@ -122,11 +122,11 @@ def main():
     p.add_argument("--steps", type=int, default=4500, help="steps per agent in each training run")
     p.add_argument("--raw-steps", type=int, default=6000, help="steps per agent of random play")
     p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--quick", action="store_true", help="one repeat of 300 steps per agent")
+    p.add_argument("--quick", action="store_true", help="one repeat of 100 steps per agent (a smoke check)")
     p.add_argument("--json", help="also write the medians here")
     a = p.parse_args()
     if a.quick:
-        a.steps, a.raw_steps, a.repeats = 300, 300, 1
+        a.steps, a.raw_steps, a.repeats = 100, 100, 1
     if a.steps <= 0 or a.raw_steps <= 0 or a.repeats <= 0:
         p.error("--steps, --raw-steps and --repeats must be positive")
     rows = {"raw (random actions)": [], "train (defaults)": [], "train --bf16": [],
