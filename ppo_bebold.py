@@ -4,7 +4,7 @@ Thesis: A. Andres, "Intrinsic motivation for sample efficiency in RL" (2023), ch
 BeBold as in T. Zhang et al. (2020).
 
     r_int_t = max(1/N(s_{t+1}) - 1/N(s_t), 0) * 1[N_ep(s_{t+1}) == 1]      BeBold (Eq. 4.5)
-    r_t = r_ext_t + beta * r_int_t,  beta = 0.005                           (Sec. 5.2.2)
+    r_t = r_ext_t + beta * r_int_t,  beta = 0.005                           (Sec. 5.3.2)
 
 The bonus pays for crossing the frontier of exploration, from a well-known state to a less-known
 one, and only on the episode's first visit of s_{t+1} (no farming by going back and forth). N counts
@@ -13,13 +13,13 @@ too (it is s_t of the next step); N_ep is cleared when the episode ends. ``--epi
 swaps the indicator for ep (1/sqrt(N_ep), Eq. 4.4) or none, for ablations. One value head, one
 GAE (Eq. 2.18); ``--num-levels K`` trains on K fixed levels (Fig. 5.10).
 
-PPO defaults: the RAPID/BeBold setup of Sec. 5.3.2 with the larger rollout the thesis found best
-for BeBold (Fig. 5.8; 16 envs x 128 steps, which is 16 GAE horizons of 128, not one of 2048):
-4 epochs, Adam eps 1e-5, clip 0.2, value clipping, per-minibatch advantage normalisation, c2 0.01,
-grad norm 0.5, lightweight MLPs 147-64-64 (ReLU here, tanh in RAPID's code). Where it differs from
-the thesis (the why in docs/bebold.md): 16 minibatches of 128 and lr 3e-4 (thesis: 4 of 512, lr
-1e-4); c1 0.25 (thesis 0.5). The thesis's T = 128 setup: --num-envs 1 --num-steps 128
---num-minibatches 4 --learning-rate 1e-4 --ent-coef 0.01 --activation tanh --vf-coef 0.5
+PPO defaults: Sec. 5.3.2's 4 epochs, clip 0.2, c2 0.01 and MLPs 147-64-64; RAPID's code's Adam eps
+1e-5, value clipping, per-minibatch advantage normalisation and grad norm 0.5; 2048 frames per
+update, as Fig. 5.8 found best for BeBold, but as 16 envs x 128 steps (16 GAE horizons and 16
+levels at once, not one env's 2048). Where it differs from the thesis (why: docs/bebold.md): 16
+minibatches of 128 and lr 3e-4 (thesis 4 of 512, 1e-4), c1 0.25 (0.5), ReLU (its code: tanh).
+The thesis's T = 128 setup: --num-envs 1 --num-steps 128 --num-minibatches 4 --learning-rate 1e-4
+--ent-coef 0.01 --activation tanh --vf-coef 0.5 (T = 2048, Fig. 5.8: --num-steps 2048)
 
 Usage:  python ppo_bebold.py --env MiniGrid-KeyCorridorS4R3-v0
 Docs:   docs/bebold.md. The appendix: checks, envs and levels, checkpoints, signals, logging.
@@ -35,7 +35,6 @@ import random
 import signal
 import sys
 import time
-import zlib
 from collections import deque
 from dataclasses import asdict, dataclass
 from typing import Annotated, Literal, Optional
@@ -52,7 +51,7 @@ from minigrid.wrappers import ImgObsWrapper
 @dataclass
 class Args:
     # Intrinsic motivation
-    beta: float = 0.005  # intrinsic coefficient beta (Eq. 2.25; Sec. 5.2.2)
+    beta: float = 0.005  # intrinsic coefficient beta (Eq. 2.25; Sec. 5.3.2)
     episodic_scaling: Literal["none", "ep", "first"] = "first"  # first: BeBold's 1[N_ep(s') == 1]; ep, none
     count_key: Literal["view", "grid"] = "view"  # counts keyed on the 7x7x3 view (thesis) or the full grid
 
@@ -62,11 +61,11 @@ class Args:
     adam_eps: float = 1e-5  # epsilon of Adam
     gamma: float = 0.99  # the discount factor gamma
     gae_lambda: float = 0.95  # the lambda of the generalized advantage estimation
-    num_minibatches: int = 16  # minibatches per epoch (must divide num_envs * num_steps; 16 of 128)
+    num_minibatches: int = 16  # minibatches per epoch (must divide num_envs * num_steps; 16 of 128 frames)
     update_epochs: int = 4  # the K epochs to update the policy
     norm_adv: bool = True  # if toggled, advantages are normalised per minibatch
     clip_coef: float = 0.2  # the surrogate clipping coefficient
-    clip_vloss: bool = True  # if toggled, the value loss is clipped as in the PPO paper
+    clip_vloss: bool = True  # clip the value loss, as OpenAI baselines' ppo2 (not in the PPO paper)
     ent_coef: float = 0.01  # coefficient of the entropy bonus
     vf_coef: float = 0.25  # c1 of Eq. 2.22 on (V - V_target)^2; thesis 0.5; 0.25 learned faster (docs)
     max_grad_norm: float = 0.5  # the maximum norm for gradient clipping
@@ -79,7 +78,7 @@ class Args:
     total_timesteps: int = 20_000_000  # total environment frames of the run
     num_envs: int = 16  # the number of parallel environments
     num_steps: int = 128  # the number of steps per env in each rollout
-    optimal_return: Optional[float] = None  # 100-episode mean that counts as optimal (default: the thesis's)
+    optimal_return: Optional[float] = None  # the optimal 100-episode mean return (default: OPTIMAL_RETURNS)
     num_levels: int = 0  # train on K fixed levels, each reset one of K level seeds (0: a new level each time)
     # Run management
     exp_name: str = os.path.basename(__file__)[: -len(".py")]  # the experiment's name (part of the run name)
@@ -87,7 +86,7 @@ class Args:
     seed: int = 1  # seed of python, numpy and torch; env i is seeded with seed + 10000 * i
     torch_deterministic: bool = True  # if toggled, `torch.backends.cudnn.deterministic=True`
     cuda: bool = True  # if toggled, cuda is used when a GPU is available
-    torch_threads: int = 1  # torch threads (0: torch's default); 1, so that two runs or one CPU lose nothing
+    torch_threads: int = 1  # 0: torch's default; 1 keeps two runs or a one-CPU task at full speed
     track: bool = False  # if toggled, the run is tracked with wandb (works with WANDB_MODE=offline)
     wandb_project_name: str = "im-sample-efficiency"  # the wandb project name
     wandb_entity: Optional[str] = None  # the entity (team) of the wandb project
@@ -213,7 +212,7 @@ class BeBoldBonus:
     def __call__(self, keys, dones, reset_keys):
         """keys[i]: key of env i's next state s'; dones[i]: the episode ended with this step;
         reset_keys[i]: key of the reset state that starts env i's next episode (if done).
-        Returns r_int (num_envs,) float32, computed after counting s'."""
+        Returns r_int (num_envs,) float32: N(s) read before counting s', N(s') after (env by env)."""
         r = np.empty(len(keys), dtype=np.float32)
         for i, key in enumerate(keys):
             n_s = self.counts[self.current[i]]
@@ -296,9 +295,9 @@ def ppo_update(agent, optimizer, args, b, device):
 
 def train(args):
     run_dir, ckpt = open_run(args, resume_keys=("network", "episodic_scaling", "count_key", "num_levels"))
-    device = seeded_device(args)  # seeds python, numpy and torch (ppo.py's preamble)
+    device = seeded_device(args)  # seeds python, numpy and torch (as CleanRL's ppo.py)
 
-    envs = make_envs(args, run_dir)  # obs: the 7x7x3 view's codes; info["level"]: the level's hash
+    envs = make_envs(args, run_dir)  # obs: the 7x7x3 view's raw codes
     obs_shape = envs.single_observation_space.shape
     N, T = args.num_envs, args.num_steps
     batch_size = N * T
@@ -321,8 +320,8 @@ def train(args):
     dones_buf = np.zeros((T, N), dtype=np.float32)
     trunc_value_buf = np.zeros((T, N), dtype=np.float32)  # V(real last obs) of truncated steps
 
-    # A resumed run starts new episodes on new levels (episodes in flight are not saved).
-    next_obs, infos = envs.reset(seed=env_seeds(args.seed, N, offset=7919 * update))  # new levels on resume
+    # A resumed run starts new episodes (those in flight are not saved), on other levels or draws
+    next_obs, infos = envs.reset(seed=env_seeds(args.seed, N, offset=7919 * update))
     for i, key in enumerate(state_keys(args, next_obs, [None] * N, infos)):
         bebold.start(i, key)  # BeBold counts the first state of every episode (s_t of its first step)
     while update < num_updates and not run.stop:
@@ -349,7 +348,7 @@ def train(args):
             dones_buf[step] = done
             # BeBold: from s to the real s'; an episode that ended starts from its reset state
             keys = state_keys(args, real_next_obs, final_infos, infos)
-            reset_keys = state_keys(args, next_obs, [None] * N, infos)  # where done: the new episode's s_0
+            reset_keys = state_keys(args, next_obs, [None] * N, infos)  # done envs: already reset, s_0
             r_int_buf[step] = bebold(keys, done, reset_keys)
 
             trunc_only = np.logical_and(truncated, np.logical_not(terminated))
@@ -425,36 +424,6 @@ def level_seeds(seed, num_levels):
     return np.random.SeedSequence(seed).generate_state(num_levels).tolist()
 
 
-class LevelId(gym.Wrapper):
-    """Adds info["level"] at every reset: a CRC32 of the initial grid and agent pose, the same for
-    the same level whatever seed produced it (a buffer's diversity of levels is measured with it)."""
-
-    def reset(self, **kwargs):
-        obs, info = self.env.reset(**kwargs)
-        env = self.env.unwrapped
-        pose = np.array([*env.agent_pos, env.agent_dir], dtype=np.uint8).tobytes()
-        info["level"] = zlib.crc32(env.grid.encode().tobytes() + pose)
-        return obs, info
-
-
-def make_env(env_id, idx, args, run_dir):
-    def thunk():
-        if args.capture_video and idx == 0:
-            env = gym.make(env_id, render_mode="rgb_array")
-            env = gym.wrappers.RecordVideo(env, os.path.join(run_dir, "videos"), disable_logger=True)
-        else:
-            env = gym.make(env_id)
-        if args.num_levels > 0:
-            env = FixedLevels(env, level_seeds(args.seed, args.num_levels))
-        env = LevelId(env)
-        env = ImgObsWrapper(env)  # the 7x7x3 egocentric view as raw integer codes
-        if args.count_key == "grid":
-            env = FullStateKey(env)
-        return gym.wrappers.RecordEpisodeStatistics(env)
-
-    return thunk
-
-
 def make_envs(args, run_dir, num_envs=None, capture_video=None):
     """gymnasium's SyncVectorEnv in this process, SAME_STEP autoreset (split_autoreset relies on it);
     one process, as it stays fast when the machine is shared (docs/results.md, throughput)."""
@@ -468,6 +437,23 @@ def eval_args(args):
 
 
 # [/shared:levels] ---------------------------------------------------------------------------
+
+
+def make_env(env_id, idx, args, run_dir):
+    def thunk():
+        if args.capture_video and idx == 0:
+            env = gym.make(env_id, render_mode="rgb_array")
+            env = gym.wrappers.RecordVideo(env, os.path.join(run_dir, "videos"), disable_logger=True)
+        else:
+            env = gym.make(env_id)
+        if args.num_levels > 0:
+            env = FixedLevels(env, level_seeds(args.seed, args.num_levels))
+        env = ImgObsWrapper(env)  # the 7x7x3 egocentric view as raw integer codes
+        if args.count_key == "grid":
+            env = FullStateKey(env)
+        return gym.wrappers.RecordEpisodeStatistics(env)
+
+    return thunk
 
 
 # [shared:env_details] -----------------------------------------------------------------------
@@ -522,7 +508,8 @@ THESIS_MULTIROOM = {  # layouts the thesis uses that minigrid does not register:
     "MiniGrid-MultiRoom-N7-S4-v0": (7, 4), "MiniGrid-MultiRoom-N10-S4-v0": (10, 4),
     "MiniGrid-MultiRoom-N7-S8-v0": (7, 8), "MiniGrid-MultiRoom-N12-S10-v0": (12, 10),
 }
-OPTIMAL_RETURNS = {  # median return of an optimal policy over levels (thesis Sec. 4.3.1, ch. 5)
+OPTIMAL_RETURNS = {  # median return of an optimal policy over levels (thesis Sec. 4.3.1)
+    # KS4R3: this repo's 0.9, as KS3R3 (the thesis gives none; nor for MN12S10: --optimal-return)
     "MiniGrid-MultiRoom-N7-S4-v0": 0.77, "MiniGrid-MultiRoom-N10-S4-v0": 0.76,
     "MiniGrid-MultiRoom-N7-S8-v0": 0.65, "MiniGrid-KeyCorridorS3R3-v0": 0.9,
     "MiniGrid-KeyCorridorS4R3-v0": 0.9, "MiniGrid-ObstructedMaze-2Dlh-v0": 0.95,
@@ -723,7 +710,7 @@ class Run:
 
 
 class OptimalTracker:
-    """Frames to optimal (thesis Tables 4.2-4.5): the first global step at which the mean extrinsic
+    """Frames to optimal (thesis Tables 4.2, 4.3 and 4.5): the first global step at which the mean extrinsic
     return of the last 100 episodes reaches the optimal return, and 95% of it. Only full windows
     count, so a few lucky early episodes do not."""
 

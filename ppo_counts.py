@@ -67,11 +67,11 @@ class Args:
     adam_eps: float = 1e-8  # epsilon of Adam
     gamma: float = 0.99  # the discount factor gamma
     gae_lambda: float = 0.95  # the lambda of the generalized advantage estimation
-    num_minibatches: int = 8  # minibatches per epoch (must divide num_envs * num_steps; 8 of 256)
+    num_minibatches: int = 8  # minibatches per epoch (must divide num_envs * num_steps; 8 of 256 frames)
     update_epochs: int = 4  # the K epochs to update the policy
     norm_adv: bool = False  # normalise advantages per minibatch (off: the thesis's ch. 4; CleanRL: on)
     clip_coef: float = 0.2  # the surrogate clipping coefficient
-    clip_vloss: bool = False  # if toggled, the value loss is clipped as in the PPO paper
+    clip_vloss: bool = False  # clip the value loss, as OpenAI baselines' ppo2 (not in the PPO paper)
     ent_coef: float = 0.0005  # coefficient of the entropy bonus
     vf_coef: float = 0.25  # c1 of Eq. 2.22 on (V - V_target)^2; thesis 0.5; 0.25 learned faster (docs)
     max_grad_norm: float = 0.5  # the maximum norm for gradient clipping
@@ -84,7 +84,7 @@ class Args:
     total_timesteps: int = 5_000_000  # total environment frames of the run
     num_envs: int = 16  # the number of parallel environments
     num_steps: int = 128  # the number of steps per env in each rollout
-    optimal_return: Optional[float] = None  # 100-episode mean that counts as optimal (default: the thesis's)
+    optimal_return: Optional[float] = None  # the optimal 100-episode mean return (default: OPTIMAL_RETURNS)
 
     # Run management
     exp_name: str = os.path.basename(__file__)[: -len(".py")]  # the experiment's name (part of the run name)
@@ -92,7 +92,7 @@ class Args:
     seed: int = 1  # seed of python, numpy and torch; env i is seeded with seed + 10000 * i
     torch_deterministic: bool = True  # if toggled, `torch.backends.cudnn.deterministic=True`
     cuda: bool = True  # if toggled, cuda is used when a GPU is available
-    torch_threads: int = 1  # torch threads (0: torch's default); 1, so that two runs or one CPU lose nothing
+    torch_threads: int = 1  # 0: torch's default; 1 keeps two runs or a one-CPU task at full speed
     track: bool = False  # if toggled, the run is tracked with wandb (works with WANDB_MODE=offline)
     wandb_project_name: str = "im-sample-efficiency"  # the wandb project name
     wandb_entity: Optional[str] = None  # the entity (team) of the wandb project
@@ -294,7 +294,7 @@ def ppo_update(agent, optimizer, args, b, device):
 
 def train(args):
     run_dir, ckpt = open_run(args, resume_keys=("network", "beta_schedule", "episodic_scaling", "count_key"))
-    device = seeded_device(args)  # seeds python, numpy and torch (ppo.py's preamble)
+    device = seeded_device(args)  # seeds python, numpy and torch (as CleanRL's ppo.py)
 
     envs = make_envs(args, run_dir)  # --num-envs envs in this process; obs: the 7x7x3 view's raw codes
     obs_shape = envs.single_observation_space.shape
@@ -328,8 +328,8 @@ def train(args):
     dones_buf = np.zeros((T, N), dtype=np.float32)
     trunc_value_buf = np.zeros((T, N), dtype=np.float32)  # V(real last obs) of truncated steps
 
-    # A resumed run starts new episodes on new levels (episodes in flight are not saved).
-    next_obs, infos = envs.reset(seed=env_seeds(args.seed, N, offset=7919 * update))  # new levels on resume
+    # A resumed run starts new episodes (those in flight are not saved) on other levels.
+    next_obs, infos = envs.reset(seed=env_seeds(args.seed, N, offset=7919 * update))
     while update < num_updates and not run.stop:
         update += 1
         if args.anneal_lr:
@@ -522,8 +522,8 @@ def combine_rewards(r_ext, r_int, beta, divide_by_one_plus_beta=False):
 
 
 def parametric_beta(t, F, K, A, B):
-    """Eq. 4.7, A + (K - A) / (1 + exp(-16 B (1 - t / F)))^20: a decay from K / (1 + e^(-16 B))^20
-    at t = 0 (0.99 K for B = 0.5) to about A at t = F; B sets how smooth it is."""
+    """Eq. 4.7, A + (K - A) / (1 + exp(-16 B (1 - t / F)))^20: a decay from A + (K - A) / (1 +
+    e^(-16 B))^20 at t = 0 (0.99 K for B = 0.5) to about A at t = F; B sets how smooth it is."""
     return A + (K - A) / (1.0 + np.exp(-16.0 * B * (1.0 - np.asarray(t, dtype=np.float64) / F))) ** 20
 
 
@@ -567,7 +567,8 @@ THESIS_MULTIROOM = {  # layouts the thesis uses that minigrid does not register:
     "MiniGrid-MultiRoom-N7-S4-v0": (7, 4), "MiniGrid-MultiRoom-N10-S4-v0": (10, 4),
     "MiniGrid-MultiRoom-N7-S8-v0": (7, 8), "MiniGrid-MultiRoom-N12-S10-v0": (12, 10),
 }
-OPTIMAL_RETURNS = {  # median return of an optimal policy over levels (thesis Sec. 4.3.1, ch. 5)
+OPTIMAL_RETURNS = {  # median return of an optimal policy over levels (thesis Sec. 4.3.1)
+    # KS4R3: this repo's 0.9, as KS3R3 (the thesis gives none; nor for MN12S10: --optimal-return)
     "MiniGrid-MultiRoom-N7-S4-v0": 0.77, "MiniGrid-MultiRoom-N10-S4-v0": 0.76,
     "MiniGrid-MultiRoom-N7-S8-v0": 0.65, "MiniGrid-KeyCorridorS3R3-v0": 0.9,
     "MiniGrid-KeyCorridorS4R3-v0": 0.9, "MiniGrid-ObstructedMaze-2Dlh-v0": 0.95,
@@ -768,7 +769,7 @@ class Run:
 
 
 class OptimalTracker:
-    """Frames to optimal (thesis Tables 4.2-4.5): the first global step at which the mean extrinsic
+    """Frames to optimal (thesis Tables 4.2, 4.3 and 4.5): the first global step at which the mean extrinsic
     return of the last 100 episodes reaches the optimal return, and 95% of it. Only full windows
     count, so a few lucky early episodes do not."""
 

@@ -3,7 +3,7 @@
 Thesis: A. Andres, "Intrinsic motivation for sample efficiency in RL" (2023), ch. 5 (Secs. 5.2-5.5);
 RAPID as in D. Zha et al. (2021). The on-policy part is ppo_bebold.py's.
 
-    r_t = r_ext_t + beta * r_int_t, beta = 0.005 (Sec. 5.2.2); --im (Fig. 5.5): bebold
+    r_t = r_ext_t + beta * r_int_t, beta = 0.005 (Sec. 5.3.2); --im (Fig. 5.5): bebold
           max(1/N(s') - 1/N(s), 0) * 1[N_ep(s') == 1] (Eq. 4.5), counts 1/sqrt(N(s')),
           counts-first 1/sqrt(N(s')) * 1[N_ep(s') == 1], or none (RAPID alone)
     S = w0 S_ext + w1 S_local + w2 S_global, w = (1, 0.1, 0.001)                        (Eq. 5.1)
@@ -53,7 +53,7 @@ from minigrid.wrappers import ImgObsWrapper
 @dataclass
 class Args:
     # Intrinsic motivation
-    beta: float = 0.005  # intrinsic coefficient beta (Eq. 2.25; Sec. 5.2.2)
+    beta: float = 0.005  # intrinsic coefficient beta (Eq. 2.25; Sec. 5.3.2)
     im: Literal["bebold", "counts", "counts-first", "none"] = "bebold"  # the intrinsic reward (Fig. 5.5)
     count_key: Literal["view", "grid"] = "view"  # counts keyed on the 7x7x3 view (thesis) or the full grid
 
@@ -75,11 +75,11 @@ class Args:
     adam_eps: float = 1e-5  # epsilon of Adam
     gamma: float = 0.99  # the discount factor gamma
     gae_lambda: float = 0.95  # the lambda of the generalized advantage estimation
-    num_minibatches: int = 16  # minibatches per epoch (must divide num_envs * num_steps; 16 of 128)
+    num_minibatches: int = 16  # minibatches per epoch (must divide num_envs * num_steps; 16 of 128 frames)
     update_epochs: int = 4  # the K epochs to update the policy
     norm_adv: bool = True  # if toggled, advantages are normalised per minibatch
     clip_coef: float = 0.2  # the surrogate clipping coefficient
-    clip_vloss: bool = True  # if toggled, the value loss is clipped as in the PPO paper
+    clip_vloss: bool = True  # clip the value loss, as OpenAI baselines' ppo2 (not in the PPO paper)
     ent_coef: float = 0.01  # coefficient of the entropy bonus
     vf_coef: float = 0.25  # c1 of Eq. 2.22 on (V - V_target)^2; thesis 0.5; 0.25 learned faster (docs)
     max_grad_norm: float = 0.5  # the maximum norm for gradient clipping
@@ -92,7 +92,7 @@ class Args:
     total_timesteps: int = 20_000_000  # total environment frames of the run
     num_envs: int = 16  # the number of parallel environments
     num_steps: int = 128  # the number of steps per env in each rollout
-    optimal_return: Optional[float] = None  # 100-episode mean that counts as optimal (default: the thesis's)
+    optimal_return: Optional[float] = None  # the optimal 100-episode mean return (default: OPTIMAL_RETURNS)
     num_levels: int = 0  # train on K fixed levels, each reset one of K level seeds (0: a new level each time)
 
     # Run management
@@ -101,7 +101,7 @@ class Args:
     seed: int = 1  # seed of python, numpy and torch; env i is seeded with seed + 10000 * i
     torch_deterministic: bool = True  # if toggled, `torch.backends.cudnn.deterministic=True`
     cuda: bool = True  # if toggled, cuda is used when a GPU is available
-    torch_threads: int = 1  # torch threads (0: torch's default); 1, so that two runs or one CPU lose nothing
+    torch_threads: int = 1  # 0: torch's default; 1 keeps two runs or a one-CPU task at full speed
     track: bool = False  # if toggled, the run is tracked with wandb (works with WANDB_MODE=offline)
     wandb_project_name: str = "im-sample-efficiency"  # the wandb project name
     wandb_entity: Optional[str] = None  # the entity (team) of the wandb project
@@ -229,7 +229,7 @@ class IntrinsicBonus:
         """keys[i]: key of env i's next state s'; dones[i]: the episode ended with this step;
         reset_keys[i]: key of the reset state that starts env i's next episode (if done).
 
-        Returns r_int (num_envs,) float32, computed after counting s'.
+        Returns r_int (num_envs,) float32: N(s) read before counting s', N(s') after (env by env).
         """
         r = np.empty(len(keys), dtype=np.float32)
         for i, key in enumerate(keys):
@@ -405,7 +405,7 @@ def ppo_update(agent, optimizer, args, b, device):
 
 def train(args):
     run_dir, ckpt = open_run(args, resume_keys=("network", "im", "count_key", "num_levels", "buffer_size"))
-    device = seeded_device(args)  # seeds python, numpy and torch (ppo.py's preamble)
+    device = seeded_device(args)  # seeds python, numpy and torch (as CleanRL's ppo.py)
 
     envs = make_envs(args, run_dir)  # obs: the 7x7x3 view's codes; info["level"]: the level's hash
     obs_shape = envs.single_observation_space.shape
@@ -441,8 +441,8 @@ def train(args):
     ep_level, ep_ext = np.zeros(N, dtype=np.int64), np.zeros(N)
     discounted = DiscountedReturns(N, args.gamma)  # logging only (appendix)
 
-    # A resumed run starts new episodes on new levels (episodes in flight are not saved).
-    next_obs, infos = envs.reset(seed=env_seeds(args.seed, N, offset=7919 * update))  # new levels on resume
+    # A resumed run starts new episodes (those in flight are not saved), on other levels or draws
+    next_obs, infos = envs.reset(seed=env_seeds(args.seed, N, offset=7919 * update))
     ep_level[:] = infos["level"]
     if bonus is not None:  # every --im counts each episode's s_0 (BeBold needs N(s_t) of its first step)
         for i, key in enumerate(state_keys(args, next_obs, [None] * N, infos)):
@@ -473,7 +473,7 @@ def train(args):
             # BeBold (or counts): from s to the real s'; an ended episode starts from its reset state
             if bonus is not None:
                 keys = state_keys(args, real_next_obs, final_infos, infos)
-                reset_keys = state_keys(args, next_obs, [None] * N, infos)  # where done: the new s_0
+                reset_keys = state_keys(args, next_obs, [None] * N, infos)  # done envs: already reset, s_0
                 r_int_buf[step] = bonus(keys, done, reset_keys)
 
             trunc_only = np.logical_and(truncated, np.logical_not(terminated))
@@ -678,36 +678,6 @@ def level_seeds(seed, num_levels):
     return np.random.SeedSequence(seed).generate_state(num_levels).tolist()
 
 
-class LevelId(gym.Wrapper):
-    """Adds info["level"] at every reset: a CRC32 of the initial grid and agent pose, the same for
-    the same level whatever seed produced it (a buffer's diversity of levels is measured with it)."""
-
-    def reset(self, **kwargs):
-        obs, info = self.env.reset(**kwargs)
-        env = self.env.unwrapped
-        pose = np.array([*env.agent_pos, env.agent_dir], dtype=np.uint8).tobytes()
-        info["level"] = zlib.crc32(env.grid.encode().tobytes() + pose)
-        return obs, info
-
-
-def make_env(env_id, idx, args, run_dir):
-    def thunk():
-        if args.capture_video and idx == 0:
-            env = gym.make(env_id, render_mode="rgb_array")
-            env = gym.wrappers.RecordVideo(env, os.path.join(run_dir, "videos"), disable_logger=True)
-        else:
-            env = gym.make(env_id)
-        if args.num_levels > 0:
-            env = FixedLevels(env, level_seeds(args.seed, args.num_levels))
-        env = LevelId(env)
-        env = ImgObsWrapper(env)  # the 7x7x3 egocentric view as raw integer codes
-        if args.count_key == "grid":
-            env = FullStateKey(env)
-        return gym.wrappers.RecordEpisodeStatistics(env)
-
-    return thunk
-
-
 def make_envs(args, run_dir, num_envs=None, capture_video=None):
     """gymnasium's SyncVectorEnv in this process, SAME_STEP autoreset (split_autoreset relies on it);
     one process, as it stays fast when the machine is shared (docs/results.md, throughput)."""
@@ -721,6 +691,36 @@ def eval_args(args):
 
 
 # [/shared:levels] ---------------------------------------------------------------------------
+
+
+def make_env(env_id, idx, args, run_dir):
+    def thunk():
+        if args.capture_video and idx == 0:
+            env = gym.make(env_id, render_mode="rgb_array")
+            env = gym.wrappers.RecordVideo(env, os.path.join(run_dir, "videos"), disable_logger=True)
+        else:
+            env = gym.make(env_id)
+        if args.num_levels > 0:
+            env = FixedLevels(env, level_seeds(args.seed, args.num_levels))
+        env = LevelId(env)  # RAPID's buffer measures its levels' diversity with it
+        env = ImgObsWrapper(env)  # the 7x7x3 egocentric view as raw integer codes
+        if args.count_key == "grid":
+            env = FullStateKey(env)
+        return gym.wrappers.RecordEpisodeStatistics(env)
+
+    return thunk
+
+
+class LevelId(gym.Wrapper):
+    """Adds info["level"] at every reset: a CRC32 of the initial grid and agent pose, the same for
+    the same level whatever seed produced it (a buffer's diversity of levels is measured with it)."""
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        env = self.env.unwrapped
+        pose = np.array([*env.agent_pos, env.agent_dir], dtype=np.uint8).tobytes()
+        info["level"] = zlib.crc32(env.grid.encode().tobytes() + pose)
+        return obs, info
 
 
 # [shared:env_details] -----------------------------------------------------------------------
@@ -775,7 +775,8 @@ THESIS_MULTIROOM = {  # layouts the thesis uses that minigrid does not register:
     "MiniGrid-MultiRoom-N7-S4-v0": (7, 4), "MiniGrid-MultiRoom-N10-S4-v0": (10, 4),
     "MiniGrid-MultiRoom-N7-S8-v0": (7, 8), "MiniGrid-MultiRoom-N12-S10-v0": (12, 10),
 }
-OPTIMAL_RETURNS = {  # median return of an optimal policy over levels (thesis Sec. 4.3.1, ch. 5)
+OPTIMAL_RETURNS = {  # median return of an optimal policy over levels (thesis Sec. 4.3.1)
+    # KS4R3: this repo's 0.9, as KS3R3 (the thesis gives none; nor for MN12S10: --optimal-return)
     "MiniGrid-MultiRoom-N7-S4-v0": 0.77, "MiniGrid-MultiRoom-N10-S4-v0": 0.76,
     "MiniGrid-MultiRoom-N7-S8-v0": 0.65, "MiniGrid-KeyCorridorS3R3-v0": 0.9,
     "MiniGrid-KeyCorridorS4R3-v0": 0.9, "MiniGrid-ObstructedMaze-2Dlh-v0": 0.95,
@@ -976,7 +977,7 @@ class Run:
 
 
 class OptimalTracker:
-    """Frames to optimal (thesis Tables 4.2-4.5): the first global step at which the mean extrinsic
+    """Frames to optimal (thesis Tables 4.2, 4.3 and 4.5): the first global step at which the mean extrinsic
     return of the last 100 episodes reaches the optimal return, and 95% of it. Only full windows
     count, so a few lucky early episodes do not."""
 

@@ -74,11 +74,11 @@ class Args:
     adam_eps: float = 1e-8  # epsilon of Adam
     gamma: float = 0.99  # the discount factor gamma
     gae_lambda: float = 0.95  # the lambda of the generalized advantage estimation
-    num_minibatches: int = 8  # minibatches per epoch (must divide num_envs * num_steps; 8 of 256)
+    num_minibatches: int = 8  # minibatches per epoch (must divide num_envs * num_steps; 8 of 256 frames)
     update_epochs: int = 4  # the K epochs to update the policy
     norm_adv: bool = False  # normalise advantages per minibatch (off: the thesis's ch. 4; CleanRL: on)
     clip_coef: float = 0.2  # the surrogate clipping coefficient
-    clip_vloss: bool = False  # if toggled, the value loss is clipped as in the PPO paper
+    clip_vloss: bool = False  # clip the value loss, as OpenAI baselines' ppo2 (not in the PPO paper)
     ent_coef: float = 0.0005  # coefficient of the entropy bonus
     vf_coef: float = 0.25  # c1 of Eq. 2.22 on (V - V_target)^2; thesis 0.5; 0.25 learned faster (docs)
     max_grad_norm: float = 0.5  # the maximum norm for gradient clipping
@@ -91,7 +91,7 @@ class Args:
     total_timesteps: int = 5_000_000  # total environment frames of the run
     num_envs: int = 16  # the number of parallel environments
     num_steps: int = 128  # the number of steps per env in each rollout
-    optimal_return: Optional[float] = None  # 100-episode mean that counts as optimal (default: the thesis's)
+    optimal_return: Optional[float] = None  # the optimal 100-episode mean return (default: OPTIMAL_RETURNS)
 
     # Run management
     exp_name: str = os.path.basename(__file__)[: -len(".py")]  # the experiment's name (part of the run name)
@@ -99,7 +99,7 @@ class Args:
     seed: int = 1  # seed of python, numpy and torch; env i is seeded with seed + 10000 * i
     torch_deterministic: bool = True  # if toggled, `torch.backends.cudnn.deterministic=True`
     cuda: bool = True  # if toggled, cuda is used when a GPU is available
-    torch_threads: int = 1  # torch threads (0: torch's default); 1, so that two runs or one CPU lose nothing
+    torch_threads: int = 1  # 0: torch's default; 1 keeps two runs or a one-CPU task at full speed
     track: bool = False  # if toggled, the run is tracked with wandb (works with WANDB_MODE=offline)
     wandb_project_name: str = "im-sample-efficiency"  # the wandb project name
     wandb_entity: Optional[str] = None  # the entity (team) of the wandb project
@@ -209,8 +209,9 @@ class Embedding(nn.Module):
     """The IM networks' state encoder (--im-network, thesis Table 4.5 "lw_im"): default, the conv
     embedding 3 x [Conv 3x3 s2 p1, 32 ch, ELU] -> 32 features; lightweight, MLP 147 -> 64 -> 64
     (ReLU). scale_input divides the codes by each channel's largest value (object 10, colour 5,
-    state 2) and the networks keep PyTorch's default init, so phi stays small (why: docs/ride.md);
-    RND standardises its input itself (Eq. 3.7) and passes scale_input=False then."""
+    state 2) and the networks keep PyTorch's default init, so phi stays small (why: docs/ride.md).
+    --im-thesis-nets passes scale_input=False and orthogonal=True (the thesis's code); RND's input
+    standardisation (Eq. 3.7) passes scale_input=False too."""
 
     def __init__(self, obs_shape, im_network="default", scale_input=True, orthogonal=False):
         super().__init__()
@@ -277,7 +278,7 @@ def im_step(module, optimizer, loss, max_grad_norm):
 # [shared:dynamics] --------------------------------------------------------------------------
 # Identical in ppo_ride.py and ppo_icm.py: the thesis compares the two under equal conditions.
 class Dynamics(nn.Module):
-    """An embedding phi (--im-network) shaped by two models (RIDE/ICM, thesis Fig. 4.1): forward
+    """An embedding phi (--im-network) shaped by two models (ICM/RIDE, thesis Figs. 2.9, 4.1): forward
     f(phi(s), onehot a) -> phi(s'), inverse g(phi(s), phi(s')) -> a; hidden layers 256 (default,
     as RIDE) or 64-64 (lightweight: "this dual FC-64 architecture also applies to the embedding
     networks", Sec. 4.2.3; Table 4.4's 12,928 and 12,871 parameters), ReLU."""
@@ -405,7 +406,7 @@ def ppo_update(agent, optimizer, args, b, device):
 def train(args):
     run_dir, ckpt = open_run(args, resume_keys=("network", "im_network", "im_thesis_nets", "beta_schedule",
                                                 "episodic_scaling", "count_key", "int_reward_norm"))
-    device = seeded_device(args)  # seeds python, numpy and torch (ppo.py's preamble)
+    device = seeded_device(args)  # seeds python, numpy and torch (as CleanRL's ppo.py)
 
     envs = make_envs(args, run_dir)  # --num-envs envs in this process; obs: the 7x7x3 view's raw codes
     obs_shape = envs.single_observation_space.shape
@@ -444,8 +445,8 @@ def train(args):
     dones_buf = np.zeros((T, N), dtype=np.float32)
     trunc_value_buf = np.zeros((T, N), dtype=np.float32)  # V(real last obs) of truncated steps
 
-    # A resumed run starts new episodes on new levels (episodes in flight are not saved).
-    next_obs, infos = envs.reset(seed=env_seeds(args.seed, N, offset=7919 * update))  # new levels on resume
+    # A resumed run starts new episodes (those in flight are not saved) on other levels.
+    next_obs, infos = envs.reset(seed=env_seeds(args.seed, N, offset=7919 * update))
     while update < num_updates and not run.stop:
         update += 1
         if args.anneal_lr:
@@ -667,8 +668,8 @@ def combine_rewards(r_ext, r_int, beta, divide_by_one_plus_beta=False):
 
 
 def parametric_beta(t, F, K, A, B):
-    """Eq. 4.7, A + (K - A) / (1 + exp(-16 B (1 - t / F)))^20: a decay from K / (1 + e^(-16 B))^20
-    at t = 0 (0.99 K for B = 0.5) to about A at t = F; B sets how smooth it is."""
+    """Eq. 4.7, A + (K - A) / (1 + exp(-16 B (1 - t / F)))^20: a decay from A + (K - A) / (1 +
+    e^(-16 B))^20 at t = 0 (0.99 K for B = 0.5) to about A at t = F; B sets how smooth it is."""
     return A + (K - A) / (1.0 + np.exp(-16.0 * B * (1.0 - np.asarray(t, dtype=np.float64) / F))) ** 20
 
 
@@ -769,7 +770,8 @@ THESIS_MULTIROOM = {  # layouts the thesis uses that minigrid does not register:
     "MiniGrid-MultiRoom-N7-S4-v0": (7, 4), "MiniGrid-MultiRoom-N10-S4-v0": (10, 4),
     "MiniGrid-MultiRoom-N7-S8-v0": (7, 8), "MiniGrid-MultiRoom-N12-S10-v0": (12, 10),
 }
-OPTIMAL_RETURNS = {  # median return of an optimal policy over levels (thesis Sec. 4.3.1, ch. 5)
+OPTIMAL_RETURNS = {  # median return of an optimal policy over levels (thesis Sec. 4.3.1)
+    # KS4R3: this repo's 0.9, as KS3R3 (the thesis gives none; nor for MN12S10: --optimal-return)
     "MiniGrid-MultiRoom-N7-S4-v0": 0.77, "MiniGrid-MultiRoom-N10-S4-v0": 0.76,
     "MiniGrid-MultiRoom-N7-S8-v0": 0.65, "MiniGrid-KeyCorridorS3R3-v0": 0.9,
     "MiniGrid-KeyCorridorS4R3-v0": 0.9, "MiniGrid-ObstructedMaze-2Dlh-v0": 0.95,
@@ -970,7 +972,7 @@ class Run:
 
 
 class OptimalTracker:
-    """Frames to optimal (thesis Tables 4.2-4.5): the first global step at which the mean extrinsic
+    """Frames to optimal (thesis Tables 4.2, 4.3 and 4.5): the first global step at which the mean extrinsic
     return of the last 100 episodes reaches the optimal return, and 95% of it. Only full windows
     count, so a few lucky early episodes do not."""
 

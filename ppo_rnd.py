@@ -1,7 +1,7 @@
 """PPO with Random Network Distillation (RND) intrinsic motivation on procedurally generated MiniGrid.
 
 Thesis: A. Andres, "Intrinsic motivation for sample efficiency in RL" (2023), ch. 4 (Secs. 2.3.1,
-4.1; Eqs. 3.6, 3.7); RND as in Burda et al. (2018).
+4.1), with ch. 3's Eqs. 3.6 and 3.7 (Sec. 3.4.3); RND as in Burda et al. (2018).
 
     r_int_t = (1/D) sum_d (f_hat(x_{t+1})_d - f(x_{t+1})_d)^2  (D features)          RND
       x = clip((s - mu) / sigma, -5, 5)  (Eq. 3.7, --rnd-obs-norm; mu, sigma from random play,
@@ -18,8 +18,8 @@ the whole rollout with its own Adam. One value head, one GAE (Eq. 2.18).
 PPO defaults are ppo_counts.py's (the thesis's ch. 4 values but c1). Where this file differs from the
 thesis's code (the why in docs/rnd.md): Eq. 3.7 and Eq. 3.6 are on by default (its ch. 4 runs use
 raw bonuses: --no-rnd-obs-norm --no-int-reward-norm); the bonus is the mean squared error over
-the D features, as that code (RIDE and NovelD take an L2 norm). The thesis's ch. 4 setting (the
-grids'): --no-rnd-obs-norm --no-int-reward-norm --im-thesis-nets --vf-coef 0.5
+the D features, as that code (the thesis's text, RIDE and NovelD write an L2 norm). The thesis's
+ch. 4 setting (the grids'): --no-rnd-obs-norm --no-int-reward-norm --im-thesis-nets --vf-coef 0.5
 
 Usage:  python ppo_rnd.py --env MiniGrid-MultiRoom-N7-S4-v0 --episodic-scaling first
 Docs:   docs/rnd.md. The appendix: checks, envs, the beta schedules, running statistics, checkpoints, logging.
@@ -63,7 +63,7 @@ class Args:
     im_learning_rate: float = 1e-4  # learning rate of the IM networks' own Adam
     im_max_grad_norm: float = 0.5  # gradient-norm clip of the IM networks
     im_epochs: int = 1  # IM gradient steps per rollout, each on the whole rollout as one batch
-    im_thesis_nets: bool = False  # IM nets as the thesis's code: raw codes in, orthogonal init (docs)
+    im_thesis_nets: bool = False  # IM nets as the thesis's code: unscaled codes in, orthogonal init (docs)
     rnd_obs_norm: bool = True  # standardise RND's input by running mean/std, clipped to [-5, 5] (Eq. 3.7)
     obs_norm_init_steps: int = 128  # random steps per env that initialise those statistics (0: none)
     int_reward_norm: bool = True  # divide r_int by the running std of the intrinsic return (Eq. 3.6)
@@ -74,11 +74,11 @@ class Args:
     adam_eps: float = 1e-8  # epsilon of Adam
     gamma: float = 0.99  # the discount factor gamma
     gae_lambda: float = 0.95  # the lambda of the generalized advantage estimation
-    num_minibatches: int = 8  # minibatches per epoch (must divide num_envs * num_steps; 8 of 256)
+    num_minibatches: int = 8  # minibatches per epoch (must divide num_envs * num_steps; 8 of 256 frames)
     update_epochs: int = 4  # the K epochs to update the policy
     norm_adv: bool = False  # normalise advantages per minibatch (off: the thesis's ch. 4; CleanRL: on)
     clip_coef: float = 0.2  # the surrogate clipping coefficient
-    clip_vloss: bool = False  # if toggled, the value loss is clipped as in the PPO paper
+    clip_vloss: bool = False  # clip the value loss, as OpenAI baselines' ppo2 (not in the PPO paper)
     ent_coef: float = 0.0005  # coefficient of the entropy bonus
     vf_coef: float = 0.25  # c1 of Eq. 2.22 on (V - V_target)^2; thesis 0.5; 0.25 learned faster (docs)
     max_grad_norm: float = 0.5  # the maximum norm for gradient clipping
@@ -91,7 +91,7 @@ class Args:
     total_timesteps: int = 5_000_000  # total environment frames of the run
     num_envs: int = 16  # the number of parallel environments
     num_steps: int = 128  # the number of steps per env in each rollout
-    optimal_return: Optional[float] = None  # 100-episode mean that counts as optimal (default: the thesis's)
+    optimal_return: Optional[float] = None  # the optimal 100-episode mean return (default: OPTIMAL_RETURNS)
 
     # Run management
     exp_name: str = os.path.basename(__file__)[: -len(".py")]  # the experiment's name (part of the run name)
@@ -99,7 +99,7 @@ class Args:
     seed: int = 1  # seed of python, numpy and torch; env i is seeded with seed + 10000 * i
     torch_deterministic: bool = True  # if toggled, `torch.backends.cudnn.deterministic=True`
     cuda: bool = True  # if toggled, cuda is used when a GPU is available
-    torch_threads: int = 1  # torch threads (0: torch's default); 1, so that two runs or one CPU lose nothing
+    torch_threads: int = 1  # 0: torch's default; 1 keeps two runs or a one-CPU task at full speed
     track: bool = False  # if toggled, the run is tracked with wandb (works with WANDB_MODE=offline)
     wandb_project_name: str = "im-sample-efficiency"  # the wandb project name
     wandb_entity: Optional[str] = None  # the entity (team) of the wandb project
@@ -209,8 +209,9 @@ class Embedding(nn.Module):
     """The IM networks' state encoder (--im-network, thesis Table 4.5 "lw_im"): default, the conv
     embedding 3 x [Conv 3x3 s2 p1, 32 ch, ELU] -> 32 features; lightweight, MLP 147 -> 64 -> 64
     (ReLU). scale_input divides the codes by each channel's largest value (object 10, colour 5,
-    state 2) and the networks keep PyTorch's default init, so phi stays small (why: docs/ride.md);
-    RND standardises its input itself (Eq. 3.7) and passes scale_input=False then."""
+    state 2) and the networks keep PyTorch's default init, so phi stays small (why: docs/ride.md).
+    --im-thesis-nets passes scale_input=False and orthogonal=True (the thesis's code); RND's input
+    standardisation (Eq. 3.7) passes scale_input=False too."""
 
     def __init__(self, obs_shape, im_network="default", scale_input=True, orthogonal=False):
         super().__init__()
@@ -282,7 +283,7 @@ class RND(nn.Module):
 
     def __init__(self, obs_shape, im_network, obs_norm, thesis_nets=False):
         super().__init__()
-        scale = not (thesis_nets or obs_norm)  # Eq. 3.7 standardises the input itself
+        scale = not (thesis_nets or obs_norm)  # Eq. 3.7 standardises the input; the thesis's nets take it raw
         self.target = Embedding(obs_shape, im_network, scale_input=scale, orthogonal=thesis_nets)
         self.predictor = Embedding(obs_shape, im_network, scale_input=scale, orthogonal=thesis_nets)
         for p in self.target.parameters():
@@ -290,6 +291,7 @@ class RND(nn.Module):
         self.obs_norm, self.obs_rms = obs_norm, RunningMeanStd(obs_shape)
 
     def forward(self, next_obs):
+        """The bonus of each s', which is also the predictor's loss (train takes its mean)."""
         x = next_obs
         if self.obs_norm:  # Eq. 3.7
             mean = torch.as_tensor(self.obs_rms.mean, dtype=x.dtype, device=x.device)
@@ -367,7 +369,7 @@ def train(args):
     run_dir, ckpt = open_run(args, resume_keys=("network", "im_network", "im_thesis_nets", "beta_schedule",
                                                 "episodic_scaling", "count_key", "int_reward_norm",
                                                 "rnd_obs_norm"))
-    device = seeded_device(args)  # seeds python, numpy and torch (ppo.py's preamble)
+    device = seeded_device(args)  # seeds python, numpy and torch (as CleanRL's ppo.py)
 
     envs = make_envs(args, run_dir)  # --num-envs envs in this process; obs: the 7x7x3 view's raw codes
     obs_shape = envs.single_observation_space.shape
@@ -391,7 +393,7 @@ def train(args):
 
     # Run: logging, checkpoints, signals; with --resume it restores these objects and the RNGs
     run = Run(args, run_dir, ckpt, agent=agent, optimizer=optimizer, rnd=rnd, rnd_optimizer=rnd_optimizer,
-              obs_rms=rnd.obs_rms, return_norm=return_norm, adaptive=adaptive)
+              obs_rms=rnd.obs_rms, return_norm=return_norm, adaptive=adaptive)  # obs_rms: not a module
     if ckpt is None and args.rnd_obs_norm and args.obs_norm_init_steps > 0:
         init_obs_stats(rnd.obs_rms, args, run_dir)
     global_step, update = run.global_step, run.update
@@ -408,8 +410,8 @@ def train(args):
     dones_buf = np.zeros((T, N), dtype=np.float32)
     trunc_value_buf = np.zeros((T, N), dtype=np.float32)  # V(real last obs) of truncated steps
 
-    # A resumed run starts new episodes on new levels (episodes in flight are not saved).
-    next_obs, infos = envs.reset(seed=env_seeds(args.seed, N, offset=7919 * update))  # new levels on resume
+    # A resumed run starts new episodes (those in flight are not saved) on other levels.
+    next_obs, infos = envs.reset(seed=env_seeds(args.seed, N, offset=7919 * update))
     while update < num_updates and not run.stop:
         update += 1
         if args.anneal_lr:
@@ -642,8 +644,8 @@ def combine_rewards(r_ext, r_int, beta, divide_by_one_plus_beta=False):
 
 
 def parametric_beta(t, F, K, A, B):
-    """Eq. 4.7, A + (K - A) / (1 + exp(-16 B (1 - t / F)))^20: a decay from K / (1 + e^(-16 B))^20
-    at t = 0 (0.99 K for B = 0.5) to about A at t = F; B sets how smooth it is."""
+    """Eq. 4.7, A + (K - A) / (1 + exp(-16 B (1 - t / F)))^20: a decay from A + (K - A) / (1 +
+    e^(-16 B))^20 at t = 0 (0.99 K for B = 0.5) to about A at t = F; B sets how smooth it is."""
     return A + (K - A) / (1.0 + np.exp(-16.0 * B * (1.0 - np.asarray(t, dtype=np.float64) / F))) ** 20
 
 
@@ -744,7 +746,8 @@ THESIS_MULTIROOM = {  # layouts the thesis uses that minigrid does not register:
     "MiniGrid-MultiRoom-N7-S4-v0": (7, 4), "MiniGrid-MultiRoom-N10-S4-v0": (10, 4),
     "MiniGrid-MultiRoom-N7-S8-v0": (7, 8), "MiniGrid-MultiRoom-N12-S10-v0": (12, 10),
 }
-OPTIMAL_RETURNS = {  # median return of an optimal policy over levels (thesis Sec. 4.3.1, ch. 5)
+OPTIMAL_RETURNS = {  # median return of an optimal policy over levels (thesis Sec. 4.3.1)
+    # KS4R3: this repo's 0.9, as KS3R3 (the thesis gives none; nor for MN12S10: --optimal-return)
     "MiniGrid-MultiRoom-N7-S4-v0": 0.77, "MiniGrid-MultiRoom-N10-S4-v0": 0.76,
     "MiniGrid-MultiRoom-N7-S8-v0": 0.65, "MiniGrid-KeyCorridorS3R3-v0": 0.9,
     "MiniGrid-KeyCorridorS4R3-v0": 0.9, "MiniGrid-ObstructedMaze-2Dlh-v0": 0.95,
@@ -945,7 +948,7 @@ class Run:
 
 
 class OptimalTracker:
-    """Frames to optimal (thesis Tables 4.2-4.5): the first global step at which the mean extrinsic
+    """Frames to optimal (thesis Tables 4.2, 4.3 and 4.5): the first global step at which the mean extrinsic
     return of the last 100 episodes reaches the optimal return, and 95% of it. Only full windows
     count, so a few lucky early episodes do not."""
 

@@ -1,6 +1,7 @@
 """ppo_bebold.py and ppo_rapid_bebold.py as a user runs them: bad input, smoke runs, BC schedules,
 level reseeding, determinism and resume."""
 import json
+import zlib
 
 import numpy as np
 import pytest
@@ -85,28 +86,39 @@ def test_rapid_ratio_schedule(tmp_path, monkeypatch):
     assert rows[-1]["rapid/xi"] == pytest.approx(0.5)
 
 
+def level_of(env):
+    """The hash RAPID's LevelId puts in info["level"], read off a sub-env just after its reset."""
+    u = env.unwrapped
+    return zlib.crc32(u.grid.encode().tobytes() + np.array([*u.agent_pos, u.agent_dir], np.uint8).tobytes())
+
+
 @pytest.mark.parametrize("module", [pb, pr])
 def test_num_levels_reseeds_every_reset_from_k_levels(module, tmp_path):
     args = module.Args(env_id="MiniGrid-MultiRoom-N7-S4-v0", num_envs=3, num_levels=4)
+    module.check_args(args)  # registers the thesis's MultiRoom layouts
     envs = module.make_envs(args, str(tmp_path))
     _, info = envs.reset(seed=module.env_seeds(args.seed, 3))
-    seen = set(info["level"].tolist())
+    seen = {level_of(e) for e in envs.envs}
     resets = 0
     for _ in range(1500):
         _, _, term, trunc, info = envs.step(envs.action_space.sample())
-        if "level" in info:
-            seen |= set(info["level"][info["_level"]].tolist())
-            resets += int(info["_level"].sum())
+        for i in np.flatnonzero(term | trunc):  # SAME_STEP autoreset: env i is already on its next level
+            seen.add(level_of(envs.envs[i]))
+            resets += 1
+            if module is pr:
+                assert info["level"][i] == level_of(envs.envs[i])
     envs.close()
     assert resets >= 20  # MultiRoom-N7-S4 episodes last at most 140 steps
     assert seen == set(pr.level_hashes(args))  # exactly the K fixed levels, every one of them
     assert len(seen) == 4
     other = pr.level_hashes(pr.Args(env_id=args.env_id, num_levels=4, seed=2))
     assert not set(other) & seen  # another seed, other levels
+    assert "level" not in info or module is pr  # BeBold needs no level ids
 
 
 def test_without_num_levels_every_episode_is_a_new_level(tmp_path):
     args = pr.Args(env_id="MiniGrid-MultiRoom-N7-S4-v0", num_envs=2)
+    pr.check_args(args)  # registers the thesis's MultiRoom layouts
     envs = pr.make_envs(args, str(tmp_path))
     _, info = envs.reset(seed=pr.env_seeds(1, 2))
     levels = list(info["level"])
