@@ -1,17 +1,23 @@
-"""Carry the runs of long grids from one machine to the next: pack runs/ into one archive that can
-be committed, and unpack it on the next machine, so that the grids resume from their checkpoints
+"""Carry the runs of long grids from one machine to the next: pack runs/ into archives that can be
+committed, and unpack them on the next machine, so that the grids resume from their checkpoints
 (run_grid and table33_runs.sh skip finished runs and resume interrupted ones).
 
-    python benchmarks/carry_runs.py pack results/carry/runs.tar.gz      # from the repo root
-    python benchmarks/carry_runs.py unpack results/carry/runs.tar.gz
+    python benchmarks/carry_runs.py pack results/carry      # from the repo root
+    python benchmarks/carry_runs.py unpack results/carry
 
-A run is a folder of runs/ that holds a config.json. A finished one (its summary.json says it was
-not interrupted, or run_grid stopped it at the optimal return) keeps what the tables and plots read (config, summary, metrics, timing, logs) and
-leaves its checkpoint out; an unfinished one keeps its checkpoint too. Only the files of the run
-folder itself go (not its videos/ or wandb/ folders), and no half-written file (*.tmp).
+A run is a folder of runs/ that holds a config.json; each becomes one archive, named after its
+path (runs/a/b/c -> a__b__c.tar.gz). A finished run (its summary.json says it was not
+interrupted, or run_grid stopped it at the optimal return) keeps what the tables and plots read
+(config, summary, metrics, timing, logs) and leaves its checkpoint out; an unfinished one keeps
+its checkpoint too. Only the files of the run folder itself go (not its videos/ or wandb/
+folders), and no half-written file (*.tmp). An archive's bytes depend only on its files, so a run
+that did not change packs to the same archive again (and git stores it once).
 """
 
 import argparse
+import glob
+import gzip
+import io
 import json
 import os
 import sys
@@ -28,49 +34,61 @@ def finished(run_dir):
         return False
 
 
-def run_files(workdir):
-    """Paths (relative to workdir) of the files to carry, run by run; and the runs' count."""
-    files, runs = [], 0
+def runs(workdir):
+    """{run folder relative to workdir: the names of its files to carry}."""
+    found = {}
     for root, dirs, names in os.walk(os.path.join(workdir, "runs")):
         dirs.sort()
         if "config.json" not in names:
             continue
         dirs[:] = []  # a run's own subfolders (videos/, wandb/) stay behind
-        runs += 1
         done = finished(root)
-        for name in sorted(names):
-            if name.endswith(".tmp") or (done and name == "checkpoint.pt"):
-                continue
-            files.append(os.path.relpath(os.path.join(root, name), workdir))
-    return files, runs
+        found[os.path.relpath(root, workdir)] = [
+            n for n in sorted(names) if not n.endswith(".tmp") and not (done and n == "checkpoint.pt")]
+    return found
 
 
-def pack(archive, workdir):
-    files, runs = run_files(workdir)
-    if not files:
+def pack(folder, workdir):
+    found = runs(workdir)
+    if not found:
         sys.exit(f"carry_runs: no runs under {os.path.join(workdir, 'runs')}")
-    os.makedirs(os.path.dirname(os.path.abspath(archive)), exist_ok=True)
-    with tarfile.open(archive + ".tmp", "w:gz") as tar:
-        for path in files:
-            tar.add(os.path.join(workdir, path), arcname=path)
-    os.replace(archive + ".tmp", archive)
-    print(f"{archive}: {runs} runs, {len(files)} files, {os.path.getsize(archive) / 1e6:.1f} MB")
+    os.makedirs(folder, exist_ok=True)
+    total = 0
+    for run, names in found.items():
+        buf = io.BytesIO()
+        with gzip.GzipFile(fileobj=buf, mode="wb", mtime=0) as gz:  # no time stamp of its own
+            with tarfile.open(fileobj=gz, mode="w", format=tarfile.PAX_FORMAT) as tar:
+                for name in names:
+                    info = tar.gettarinfo(os.path.join(workdir, run, name), arcname=os.path.join(run, name))
+                    info.uid = info.gid = 0
+                    info.uname = info.gname = ""
+                    with open(os.path.join(workdir, run, name), "rb") as f:
+                        tar.addfile(info, f)
+        path = os.path.join(folder, os.path.relpath(run, "runs").replace(os.sep, "__") + ".tar.gz")
+        with open(path + ".tmp", "wb") as f:
+            f.write(buf.getvalue())
+        os.replace(path + ".tmp", path)
+        total += len(buf.getvalue())
+    print(f"{folder}: {len(found)} runs, {sum(map(len, found.values()))} files, {total / 1e6:.1f} MB")
 
 
-def unpack(archive, workdir):
-    with tarfile.open(archive) as tar:
-        members = tar.getmembers()
-        bad = [m.name for m in members if not m.name.startswith("runs/")]
-        if bad:
-            sys.exit(f"carry_runs: {archive} holds files outside runs/ ({bad[0]}); nothing unpacked")
-        tar.extractall(workdir, filter="data")  # "data": no absolute paths, links out or devices
-    print(f"{archive}: {len(members)} files unpacked into {os.path.join(workdir, 'runs')}")
+def unpack(folder, workdir):
+    archives = sorted(glob.glob(os.path.join(folder, "*.tar.gz")))
+    if not archives:
+        sys.exit(f"carry_runs: no archives in {folder}")
+    for archive in archives:
+        with tarfile.open(archive) as tar:
+            bad = [m.name for m in tar.getmembers() if not m.name.startswith("runs/")]
+            if bad:
+                sys.exit(f"carry_runs: {archive} holds files outside runs/ ({bad[0]}); not unpacked")
+            tar.extractall(workdir, filter="data")  # "data": no absolute paths, links out or devices
+    print(f"{folder}: {len(archives)} runs unpacked into {os.path.join(workdir, 'runs')}")
 
 
 if __name__ == "__main__":
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("action", choices=("pack", "unpack"))
-    p.add_argument("archive")
+    p.add_argument("folder", help="where the archives go (pack) or are (unpack)")
     p.add_argument("--workdir", default=".", help="the folder that holds runs/ (default: here)")
     a = p.parse_args()
-    (pack if a.action == "pack" else unpack)(a.archive, a.workdir)
+    (pack if a.action == "pack" else unpack)(a.folder, a.workdir)

@@ -449,8 +449,9 @@ mkdir -p runs/$name && echo '{{"interrupted": false}}' > runs/$name/summary.json
 
 def test_carry_runs_keeps_the_checkpoints_of_unfinished_runs_only(tmp_path):
     """benchmarks/carry_runs.py: pack, then unpack on a "new machine": every run's results come
-    back byte for byte, the unfinished run's checkpoint too, the finished run's checkpoint, its
-    videos and a half-written file do not; an archive with a path outside runs/ is refused."""
+    back byte for byte, the unfinished run's checkpoint too, the finished runs' checkpoints, videos
+    and a half-written file do not; packed again, an unchanged run gives the same archive; an
+    archive with a path outside runs/ is refused."""
     import tarfile
 
     script = os.path.join(ROOT, "benchmarks", "carry_runs.py")
@@ -468,12 +469,20 @@ def test_carry_runs_keeps_the_checkpoints_of_unfinished_runs_only(tmp_path):
         (d / "checkpoint.pt.tmp").write_bytes(b"half")
     (optimal / "stopped_at_optimal").write_text("")
     (old / "runs" / "stray.txt").write_text("not a run")
-    archive = str(tmp_path / "carry" / "runs.tar.gz")
+    carry = tmp_path / "carry"
     run = lambda *a: subprocess.run([sys.executable, script, *a], capture_output=True, text=True, timeout=60)
-    out = run("pack", archive, "--workdir", str(old))
+    out = run("pack", str(carry), "--workdir", str(old))
     assert out.returncode == 0 and "3 runs, 11 files" in out.stdout
+    assert sorted(p.name for p in carry.iterdir()) == ["g__A__env__seed1.tar.gz", "g__A__env__seed2.tar.gz",
+                                                       "table33__CC__seed1.tar.gz"]
+    first = {p.name: p.read_bytes() for p in carry.iterdir()}
+    time.sleep(1.1)
+    (going / "metrics.jsonl").write_text('{"global_step": 2}\n')  # the unfinished run goes on
+    assert run("pack", str(carry), "--workdir", str(old)).returncode == 0
+    again = {p.name: p.read_bytes() for p in carry.iterdir()}
+    assert [n for n in first if first[n] != again[n]] == ["table33__CC__seed1.tar.gz"]
     new.mkdir()
-    assert run("unpack", archive, "--workdir", str(new)).returncode == 0
+    assert run("unpack", str(carry), "--workdir", str(new)).returncode == 0
     carried = sorted(str(p.relative_to(new)) for p in new.rglob("*") if p.is_file())
     expect = [f"{d.relative_to(old)}/{n}" for d in (done, going, optimal)
               for n in ("config.json", "metrics.jsonl", "summary.json")]
@@ -481,8 +490,10 @@ def test_carry_runs_keeps_the_checkpoints_of_unfinished_runs_only(tmp_path):
     assert carried == sorted(expect)
     for path in carried:
         assert (new / path).read_bytes() == (old / path).read_bytes()
-    with tarfile.open(tmp_path / "bad.tar.gz", "w:gz") as tar:
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    with tarfile.open(bad / "x.tar.gz", "w:gz") as tar:
         tar.add(done / "config.json", arcname="ppo_counts.py")
-    out = run("unpack", str(tmp_path / "bad.tar.gz"), "--workdir", str(tmp_path / "x"))
+    out = run("unpack", str(bad), "--workdir", str(tmp_path / "x"))
     assert out.returncode != 0 and "outside runs/" in out.stderr and not (tmp_path / "x").exists()
-    assert run("pack", archive, "--workdir", str(tmp_path / "x")).returncode != 0  # no runs: an error
+    assert run("pack", str(carry), "--workdir", str(tmp_path / "x")).returncode != 0  # no runs: an error
