@@ -1,20 +1,19 @@
 #!/bin/bash
-# The reproduction runs of docs/results.md still to make, two at a time on a 2-core machine: the
-# Table 3.3 ViZDoom runs (benchmarks/table33_runs.sh) in one lane, the MiniGrid slices in the other,
-# one torch thread each. Seed 1 of Table 4.3's MN7S4 column and of Table 4.5's RIDE rows is done
-# (docs/results.md). Resumable: launched again, finished runs are skipped and interrupted ones
-# resume from their checkpoints (from one machine to the next: benchmarks/carry_runs.py).
+# The MiniGrid reproduction runs of docs/results.md still to make, two at a time with one torch
+# thread each (Table 3.3's ViZDoom runs have their own runner, benchmarks/table33_runs.sh). Seed 1
+# of Table 4.3's MN7S4 column and of Table 4.5's RIDE rows is done (docs/results.md). Resumable:
+# launched again, finished runs are skipped and interrupted ones resume from their checkpoints
+# (from one machine to the next: benchmarks/carry_runs.py).
 # Usage: bash benchmarks/reproduction_queue.sh [WORKDIR]
 set -u
 cd "$(dirname "$0")/.."
-WORKDIR=${1:-.}
-mkdir -p "$WORKDIR/runs"
-bash benchmarks/table33_runs.sh "$WORKDIR" > "$WORKDIR/runs/table33_runs.log" 2>&1 &
 G="python benchmarks/run_grid.py"
-W="--workers 1 --workdir $WORKDIR"
+W="--workers 2 --workdir ${1:-.}"
 MN7S4=MiniGrid-MultiRoom-N7-S4-v0
 MN7S8=MiniGrid-MultiRoom-N7-S8-v0
-# the headline command's check (KS4R3, 10M), then Fig. 5.4 at T = 128 (seed 1)
+# the headline command's check (KS4R3, 10M; seed 2 is done, seed 1 starts again: its checkpoint
+# was not carried), then Fig. 5.4 at T = 128 (seed 1)
+$G benchmarks/grids/repo_checks.json --only BeBold --envs MiniGrid-KeyCorridorS4R3-v0 --seeds 3 --stop-at-optimal $W
 $G benchmarks/grids/repo_checks.json --only BeBold --envs MiniGrid-KeyCorridorS4R3-v0 --stop-at-optimal $W
 $G benchmarks/grids/ch5_fig5_4.json --only BeBold RAPID+BeBold --envs $MN7S8 --seeds 1 --max-timesteps 3000000 $W
 # seeds 2 and 3 of Table 4.3's MN7S4 column (capped at 4M frames) and of Table 4.5's RIDE rows
@@ -23,4 +22,3 @@ $G benchmarks/grids/ch4_networks.json --only RIDE_lw_im RIDE_lw_tot --envs $MN7S
     --max-timesteps 4000000 --stop-at-optimal $W
 # the RIDE --int-reward-norm study (KS3R3, 7M)
 $G benchmarks/grids/ride_int_reward_norm.json --stop-at-optimal $W
-wait
