@@ -781,6 +781,9 @@ class Run:
                 obj.load_state_dict(ckpt[name]) if hasattr(obj, "load_state_dict") else obj.update(ckpt[name])
             self.tracker.load_state_dict(ckpt["tracker"])
             self.global_step, self.update = ckpt["global_step"], ckpt["update"]
+            # the episodes in flight were not saved, so the first to end now are the short ones
+            max_steps = gym.make(args.env_id).unwrapped.max_steps
+            self.tracker.hold_until = self.global_step + args.num_envs * max_steps
             random.setstate(ckpt["rng"]["python"])
             np.random.set_state(ckpt["rng"]["numpy"])
             torch.set_rng_state(ckpt["rng"]["torch"])
@@ -873,19 +876,22 @@ class Run:
 class OptimalTracker:
     """Frames to optimal (thesis Tables 4.2, 4.3 and 4.5): the first global step at which the mean extrinsic
     return of the last 100 episodes reaches the optimal return, and 95% of it. Only full windows
-    count, so a few lucky early episodes do not."""
+    count, so a few lucky early episodes do not. After a resume only a window of episodes that ended
+    at hold_until or later counts: the episodes in flight were lost, and until every env could have
+    played out a whole one, only short episodes end."""
 
     def __init__(self, optimal_return, window=100):
         self.optimal, self.window = optimal_return, window
         self.returns, self.lengths = deque(maxlen=window), deque(maxlen=window)
         self.frames_to_optimal = self.frames_to_95 = None
-        self.episodes = 0
+        self.episodes = self.hold_until = self.clean = 0  # clean: episodes ended at hold_until or later
 
     def add(self, ret, length, global_step):
         self.returns.append(float(ret))
         self.lengths.append(int(length))
         self.episodes += 1
-        if self.optimal is None or len(self.returns) < self.window:
+        self.clean = self.clean + 1 if global_step >= self.hold_until else 0
+        if self.optimal is None or self.clean < self.window:
             return
         mean = sum(self.returns) / len(self.returns)
         if self.frames_to_95 is None and mean >= 0.95 * self.optimal:

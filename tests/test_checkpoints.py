@@ -92,6 +92,27 @@ def test_resume_restores_every_rng_before_training_goes_on(module, tmp_path, mon
     assert not torch.equal(saved["torch"], torch.get_rng_state())
 
 
+@pytest.mark.parametrize("module", [pc, pr], ids=lambda m: m.__name__)
+def test_a_resumed_run_records_no_optimal_crossing_for_one_episode_length(module, tmp_path, monkeypatch):
+    """The episodes in flight at the checkpoint are lost, and right after a resume only short ones
+    can end: for max_steps steps per env (one whole episode) no frames-to-optimal is recorded."""
+    monkeypatch.chdir(tmp_path)
+    path = checkpoint_of(module, tmp_path)
+    step = module.load_checkpoint(path)["global_step"]
+    seen = []
+    real_init = module.Run.__init__
+
+    def init(self, *a, **k):
+        real_init(self, *a, **k)
+        seen.append(self.tracker.hold_until)
+
+    monkeypatch.setattr(module.Run, "__init__", init)
+    argv = SMALL + EXTRA[module]
+    env_id = argv[argv.index("--env") + 1] if "--env" in argv else module.Args().env_id
+    assert isinstance(run_main(module, argv + ["--total-timesteps", "256", "--resume", str(path)]), dict)
+    assert seen == [step + 2 * module.gym.make(env_id).unwrapped.max_steps]
+
+
 def same_state(a, b):
     """Nested equality of checkpoint contents (tensors, arrays, NaN-safe floats, lists, dicts)."""
     if isinstance(a, dict):

@@ -107,6 +107,18 @@ def test_optimal_tracker_needs_a_full_window():
     assert tr2.frames_to_95 == 100 and tr2.frames_to_optimal is None
 
 
+def test_optimal_tracker_counts_only_a_window_ended_after_hold_until():
+    tr = pc.OptimalTracker(0.8, window=2)
+    tr.hold_until = 100  # as a resume sets it
+    for step in (10, 20, 99):
+        tr.add(1.0, 10, step)
+    assert tr.frames_to_optimal is None and tr.frames_to_95 is None and tr.mean_return() == 1.0
+    tr.add(1.0, 10, 100)  # the window still holds an episode that ended before hold_until
+    assert tr.frames_to_optimal is None
+    tr.add(1.0, 10, 110)
+    assert tr.frames_to_optimal == 110 and tr.frames_to_95 == 110
+
+
 def test_optimal_tracker_restores_its_own_window():
     tr = pc.OptimalTracker(0.5, window=3)
     for r in (0.0, 0.0, 1.0, 1.0):
