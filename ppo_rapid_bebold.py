@@ -916,7 +916,11 @@ class Run:
     def episodes_ended(self, final_infos, global_step):
         for fi in final_infos:
             if fi is not None and "episode" in fi:
+                reached = self.tracker.frames_to_optimal is not None
                 self.tracker.add(fi["episode"]["r"], fi["episode"]["l"], global_step)
+                if not reached and self.tracker.frames_to_optimal is not None:  # run_grid waits for it
+                    print(f"optimal return {self.tracker.optimal} reached at step {global_step:,}",
+                          flush=True)
 
     def sps(self):
         return (self.global_step - self.start_step) / max(time.time() - self.start_time, 1e-9)

@@ -17,14 +17,13 @@ Every run goes to runs/{grid}/{label}/{env id}__seed{S}/ (the scripts' own layou
 script's stdout and stderr in stdout.log there. A run whose summary.json says it finished is
 skipped when the grid is launched again; an interrupted one resumes from its checkpoint
 (runs are started with --save-model). With --stop-at-optimal a run is stopped (SIGTERM, so it
-writes its summary) once its 100-episode mean return reaches the env's optimal return: a
-frames-to-optimal table needs nothing after that.
+writes its summary) once the script prints that it reached the optimal return (frames to optimal
+by its own rule, under the run's --optimal-return): a frames-to-optimal table needs nothing after.
 
 With more than one worker, each run gets `--torch-threads 1` (unless the grid sets it; the
 MiniGrid scripts' default already) so that N runs share N cores without oversubscribing them.
 """
 import argparse
-import ast
 import json
 import os
 import shlex
@@ -91,15 +90,6 @@ def expand(grid, budget_scale=1.0, max_timesteps=None, only=None, envs=None, see
     return runs
 
 
-def optimal_returns():
-    """The scripts' OPTIMAL_RETURNS table, read from ppo_counts.py's source (not imported)."""
-    tree = ast.parse(open(os.path.join(ROOT, "ppo_counts.py")).read())
-    for node in tree.body:
-        if isinstance(node, ast.Assign) and any(getattr(t, "id", None) == "OPTIMAL_RETURNS" for t in node.targets):
-            return ast.literal_eval(node.value)
-    return {}
-
-
 def command(run, grid_name, workers, python=sys.executable, extra=()):
     cmd = [python, os.path.join(ROOT, run.script), "--env-id", run.env_id, "--seed", str(run.seed),
            "--total-timesteps", str(run.budget), "--run-name", run.name(grid_name), "--save-model",
@@ -122,21 +112,18 @@ def status(run_dir):
     return "resume" if os.path.isfile(os.path.join(run_dir, "checkpoint.pt")) else "new"
 
 
-def last_metrics(run_dir):
-    path = os.path.join(run_dir, "metrics.jsonl")
+def reached_optimal(run_dir):
+    """Whether the script, since its last launch, printed that it reached the optimal return: its
+    own frames-to-optimal rule (a full window of 100 episodes, after a resume of episodes that ended
+    once every env could have played out a whole one; --optimal-return or the env's table value)."""
     try:
-        with open(path, "rb") as f:
-            f.seek(max(0, os.path.getsize(path) - 8192))
-            lines = f.read().decode(errors="ignore").strip().splitlines()
-        return json.loads(lines[-1]) if lines else None
-    except (OSError, ValueError):
-        return None
-
-
-def reached_optimal(run_dir, optimal):
-    m = last_metrics(run_dir)
-    return (m is not None and optimal is not None and m.get("charts/episodes", 0) >= 100
-            and m.get("charts/episodic_return", 0.0) >= optimal)
+        with open(os.path.join(run_dir, "stdout.log"), errors="ignore") as f:
+            text = f.read()
+    except OSError:
+        return False
+    last_launch = text.rsplit("\n$ ", 1)[-1]
+    return any(line.startswith("optimal return ") and " reached at step " in line
+               for line in last_launch.splitlines())
 
 
 def start(run, grid_name, workdir, workers, python, extra):
@@ -169,7 +156,6 @@ def describe(run_dir):
 
 def run_local(runs, grid_name, workdir, workers, stop_at_optimal, python=sys.executable, extra=(), poll_s=2.0):
     """Runs the grid with at most `workers` runs at a time. Returns {run name: return code}."""
-    optimal = optimal_returns() if stop_at_optimal else {}
     pending, running, results = list(runs), [], {}
     total = len(runs)
     while pending or running:
@@ -186,7 +172,7 @@ def run_local(runs, grid_name, workdir, workers, stop_at_optimal, python=sys.exe
             run, proc, run_dir, t0 = item
             marker = os.path.join(run_dir, "stopped_at_optimal")
             if (stop_at_optimal and proc.poll() is None and not os.path.exists(marker)
-                    and reached_optimal(run_dir, optimal.get(run.env_id))):
+                    and reached_optimal(run_dir)):
                 open(marker, "w").close()
                 proc.send_signal(signal.SIGTERM)  # once: a second one would stop the script at once
             if proc.poll() is not None:

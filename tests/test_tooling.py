@@ -70,7 +70,6 @@ def test_runner_resumes_an_interrupted_run(tmp_path, capsys):
 
 def test_runner_stops_a_run_at_the_optimal_return(tmp_path, monkeypatch, capsys):
     # Empty-5x5 with a tiny "optimal" return is reached as soon as 100 episodes are in
-    monkeypatch.setattr(run_grid, "optimal_returns", lambda: {"MiniGrid-Empty-5x5-v0": 0.01})
     grid = tiny_grid(tmp_path, budget=2_000_000, extra=["--optimal-return", "0.01"])
     t0 = time.time()
     assert run_grid.main([grid, "--workers", "2", "--workdir", str(tmp_path), "--stop-at-optimal"]) == 0
@@ -80,6 +79,17 @@ def test_runner_stops_a_run_at_the_optimal_return(tmp_path, monkeypatch, capsys)
     assert summary["interrupted"] and summary["global_step"] < 2_000_000
     assert summary["frames_to_optimal"] is not None
     assert (run / "stopped_at_optimal").exists() and run_grid.status(str(run)) == "done"
+
+
+def test_runner_reads_the_optimal_line_of_the_last_launch_only(tmp_path):
+    log = tmp_path / "stdout.log"
+    assert not run_grid.reached_optimal(str(tmp_path))  # no log yet
+    log.write_text("$ python ppo_counts.py\n[ 1.0%] step 2,048 | return 0.9\n")
+    assert not run_grid.reached_optimal(str(tmp_path))  # a mean of 0.9 is not the tracker's crossing
+    log.write_text(log.read_text() + "optimal return 0.9 reached at step 4,096\n")
+    assert run_grid.reached_optimal(str(tmp_path))
+    log.write_text(log.read_text() + "$ python ppo_counts.py --resume x\n[ 2.0%] step 6,144\n")
+    assert not run_grid.reached_optimal(str(tmp_path))  # that was an earlier launch
 
 
 def test_runner_signals_a_run_that_reached_the_optimal_return_once(tmp_path, monkeypatch):
@@ -99,7 +109,7 @@ def test_runner_signals_a_run_that_reached_the_optimal_return_once(tmp_path, mon
     proc = SlowToStop()
     run = run_grid.Run("x", "ppo_counts.py", "MiniGrid-Empty-5x5-v0", 1, 1000)
     monkeypatch.setattr(run_grid, "start", lambda *a: (proc, str(tmp_path), "new"))
-    monkeypatch.setattr(run_grid, "reached_optimal", lambda run_dir, optimal: True)
+    monkeypatch.setattr(run_grid, "reached_optimal", lambda run_dir: True)
     monkeypatch.setattr(run_grid, "describe", lambda run_dir: "")
     assert run_grid.run_local([run], "g", str(tmp_path), 1, True, poll_s=0.0) == {run.name("g"): 0}
     assert proc.signals == [signal.SIGTERM]
