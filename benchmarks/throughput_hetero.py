@@ -86,12 +86,13 @@ def update_sps(bf16, repeats=5):
         actor = ph.Actor(b["n"], bf16)
         agents.append((actor, torch.optim.Adam(actor.parameters(), lr=args.learning_rate, eps=args.adam_eps), b))
     times = []
-    for _ in range(repeats + 1):  # the first one warms up
+    warmup = 1 if repeats > 1 else 0  # the first one warms up (not in a one-repeat smoke check)
+    for _ in range(repeats + warmup):
         start = time.perf_counter()
         for k, (actor, actor_opt, b) in enumerate(agents):
             ph.ppo_update(actor, actor_opt, critic, critic_opt, b, args, k)
         times.append(time.perf_counter() - start)
-    return 2 * T * N / statistics.median(times[1:])
+    return 2 * T * N / statistics.median(times[warmup:])
 
 
 BUSY = "while True:\n    pass\n"  # one single-threaded Python loop: another user's job
@@ -122,11 +123,11 @@ def main():
     p.add_argument("--steps", type=int, default=4500, help="steps per agent in each training run")
     p.add_argument("--raw-steps", type=int, default=6000, help="steps per agent of random play")
     p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--quick", action="store_true", help="one repeat of 100 steps per agent (a smoke check)")
+    p.add_argument("--quick", action="store_true", help="one repeat of 50 steps per agent, one update (a smoke check)")
     p.add_argument("--json", help="also write the medians here")
     a = p.parse_args()
     if a.quick:
-        a.steps, a.raw_steps, a.repeats = 100, 100, 1
+        a.steps, a.raw_steps, a.repeats = 50, 100, 1  # 50: one rollout, one update
     if a.steps <= 0 or a.raw_steps <= 0 or a.repeats <= 0:
         p.error("--steps, --raw-steps and --repeats must be positive")
     rows = {"raw (random actions)": [], "train (defaults)": [], "train --bf16": [],
