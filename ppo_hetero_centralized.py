@@ -499,6 +499,8 @@ def train(args):  # args arrive resolved (resolve_args): the preset and the setu
     global_step = update = 0
     if args.resume:
         global_step, update = restore(load_checkpoint(args.resume), saved)
+        for tracker in trackers:  # its games in flight were lost (AgentTracker.add)
+            tracker.hold_until = global_step + N * args.max_episode_steps
     run_logger = RunLogger(args, run_dir, update if args.resume else None)
     stop_flag = StopFlag()
 
@@ -568,7 +570,8 @@ def train(args):  # args arrive resolved (resolve_args): the preset and the setu
                                                        done=bool(done[i]))
                     ep_len[k][i] += 1
                     if done[i]:
-                        trackers[k].add(bool(term[i]), bool(ep_shortcut[k][i]), int(ep_len[k][i]))
+                        trackers[k].add(bool(term[i]), bool(ep_shortcut[k][i]), int(ep_len[k][i]),
+                                        global_step)
                         ep_len[k][i], ep_shortcut[k][i] = 0, False
                         if trunc[i]:
                             b["final_obs"][(t, i)] = infos["final_obs"][i]
@@ -1162,10 +1165,14 @@ class AgentTracker:
         self.game_success = deque(maxlen=100)
         self.episodes = self.games = 0
         self.episodes_to_90 = self.episodes_to_80_opt = None
+        self.hold_until, self.clean, self.held = 0, 0, False  # set by a resume: see add
 
-    def add(self, success, through_shortcut, length):
-        """One finished game."""
+    def add(self, success, through_shortcut, length, global_step=0):
+        """One finished game. A resume loses the games in flight, and until every game could have
+        played out a whole one (global_step < hold_until) only short games end: the episodes to 90%
+        and to 80% count only a window of episodes whose games all ended after that (clean)."""
         self.games += 1
+        self.held |= global_step < self.hold_until
         self.game_success.append(float(success))
         won_opt = float(success and through_shortcut)
         self.pending.append((float(success), won_opt, length if success else None))
@@ -1174,12 +1181,13 @@ class AgentTracker:
         won, opt, lengths = zip(*self.pending)
         self.pending = []
         self.episodes += 1
+        self.clean, self.held = (0 if self.held else self.clean + 1), False
         self.success.append(float(np.mean(won)))
         self.opt.append(float(np.mean(opt)))
         self.steps.append([n for n in lengths if n is not None])  # Table 3.3: over the successes
-        if self.episodes_to_90 is None and len(self.success) == 100 and self.success_rate() >= 0.9:
+        if self.episodes_to_90 is None and self.clean >= 100 and self.success_rate() >= 0.9:
             self.episodes_to_90 = self.episodes
-        if self.episodes_to_80_opt is None and len(self.opt) == 100 and self.opt_rate() >= 0.8:
+        if self.episodes_to_80_opt is None and self.clean >= 100 and self.opt_rate() >= 0.8:
             self.episodes_to_80_opt = self.episodes
 
     def state_dict(self):

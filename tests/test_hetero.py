@@ -390,6 +390,8 @@ def test_checkpoint_resume_and_a_refused_resume(tmp_path, monkeypatch):
     assert [json.loads(r)["update"] for r in rows] == [1, 2, 3, 4] and "stale" not in rows[2]
     after = ph.load_checkpoint(path)
     assert after["counts"][0].sum() == 128  # the counts carried over
+    # the games in flight were lost: the episodes-to marks wait until every game could have ended
+    assert [t["hold_until"] for t in after["trackers"]] == [32 + 2 * 2600] * 2  # Setup 3's 2600 steps
     assert run_main(ph, more + ["--setup", "1"]) == 2
 
 
@@ -533,6 +535,18 @@ def test_an_episode_is_an_agents_games_as_in_the_thesis():
     restored = ph.AgentTracker(games=3)
     restored.load_state_dict(tr.state_dict())
     assert vars(restored) == vars(tr)
+
+
+def test_agent_tracker_after_a_resume_counts_only_episodes_whose_games_all_ended_after_the_hold():
+    tr = ph.AgentTracker(games=2)
+    tr.hold_until = 1000
+    tr.add(True, True, 10, global_step=990)  # before the hold: its episode is not clean
+    for _ in range(2 * 100 - 1):
+        tr.add(True, True, 10, global_step=1000)
+    assert tr.episodes == 100 and tr.success_rate() == 1.0 and tr.episodes_to_90 is None
+    tr.add(True, True, 10, global_step=1000)
+    tr.add(True, True, 10, global_step=1000)
+    assert tr.episodes_to_90 == 101 and tr.episodes_to_80_opt == 101
 
 
 def test_intrinsic_return_norm_by_hand():
