@@ -889,7 +889,8 @@ class Run:
             self.global_step, self.update = ckpt["global_step"], ckpt["update"]
             # the episodes in flight were not saved, so the first to end now are the short ones
             max_steps = gym.make(args.env_id).unwrapped.max_steps
-            self.tracker.hold_until = self.global_step + args.num_envs * max_steps
+            self.tracker.hold_until, self.tracker.clean = self.global_step + args.num_envs * max_steps, 0
+            self.say_optimal()  # once more, if an earlier launch reached it
             random.setstate(ckpt["rng"]["python"])
             np.random.set_state(ckpt["rng"]["numpy"])
             torch.set_rng_state(ckpt["rng"]["torch"])
@@ -918,9 +919,14 @@ class Run:
             if fi is not None and "episode" in fi:
                 reached = self.tracker.frames_to_optimal is not None
                 self.tracker.add(fi["episode"]["r"], fi["episode"]["l"], global_step)
-                if not reached and self.tracker.frames_to_optimal is not None:  # run_grid waits for it
-                    print(f"optimal return {self.tracker.optimal} reached at step {global_step:,}",
-                          flush=True)
+                if not reached:
+                    self.say_optimal()
+
+    def say_optimal(self):
+        """The line benchmarks/run_grid.py --stop-at-optimal waits for, once frames to optimal is in."""
+        t = self.tracker
+        if t.frames_to_optimal is not None:
+            print(f"optimal return {t.optimal} reached at step {t.frames_to_optimal:,}", flush=True)
 
     def sps(self):
         return (self.global_step - self.start_step) / max(time.time() - self.start_time, 1e-9)
@@ -987,20 +993,20 @@ class OptimalTracker:
     """Frames to optimal (thesis Tables 4.2, 4.3 and 4.5): the first global step at which the mean extrinsic
     return of the last 100 episodes reaches the optimal return, and 95% of it. Only full windows
     count, so a few lucky early episodes do not. After a resume only a window of episodes that ended
-    at hold_until or later counts: the episodes in flight were lost, and until every env could have
-    played out a whole one, only short episodes end."""
+    after hold_until counts: the episodes in flight were lost, and until every env could have played
+    out a whole one, only short episodes end."""
 
     def __init__(self, optimal_return, window=100):
         self.optimal, self.window = optimal_return, window
         self.returns, self.lengths = deque(maxlen=window), deque(maxlen=window)
         self.frames_to_optimal = self.frames_to_95 = None
-        self.episodes = self.hold_until = self.clean = 0  # clean: episodes ended at hold_until or later
+        self.episodes = self.hold_until = self.clean = 0  # clean: episodes ended after hold_until
 
     def add(self, ret, length, global_step):
         self.returns.append(float(ret))
         self.lengths.append(int(length))
         self.episodes += 1
-        self.clean = self.clean + 1 if global_step >= self.hold_until else 0
+        self.clean = self.clean + 1 if global_step > self.hold_until else 0
         if self.optimal is None or self.clean < self.window:
             return
         mean = sum(self.returns) / len(self.returns)

@@ -11,8 +11,8 @@ G="python benchmarks/run_grid.py"
 W="--workers 2 --workdir ${1:-.}"
 MN7S4=MiniGrid-MultiRoom-N7-S4-v0
 MN7S8=MiniGrid-MultiRoom-N7-S8-v0
-# the headline command's check (KS4R3, 10M; seed 2 is done, seeds 1 and 3 resume from their
-# checkpoints), then Fig. 5.4 at T = 128 (seed 1)
+# the headline command's check (KS4R3, 10M; seeds 1 and 2 are done, seed 3 resumes from its
+# checkpoint), then Fig. 5.4 at T = 128 (seed 1)
 $G benchmarks/grids/repo_checks.json --only BeBold --envs MiniGrid-KeyCorridorS4R3-v0 --stop-at-optimal $W
 $G benchmarks/grids/ch5_fig5_4.json --only BeBold RAPID+BeBold --envs $MN7S8 --seeds 1 --max-timesteps 3000000 $W
 # seeds 2 and 3 of Table 4.3's MN7S4 column (capped at 4M frames) and of Table 4.5's RIDE rows

@@ -126,6 +126,16 @@ def reached_optimal(run_dir):
                for line in last_launch.splitlines())
 
 
+def ends_a_line(path):
+    """Whether the file is empty or ends with a newline (a run killed mid-line does not)."""
+    try:
+        with open(path, "rb") as f:
+            f.seek(-1, os.SEEK_END)
+            return f.read(1) == b"\n"
+    except OSError:  # an empty file cannot seek before its start
+        return True
+
+
 def start(run, grid_name, workdir, workers, python, extra):
     run_dir = os.path.join(workdir, "runs", run.name(grid_name))
     state = status(run_dir)
@@ -135,8 +145,9 @@ def start(run, grid_name, workdir, workers, python, extra):
     cmd = command(run, grid_name, workers, python, extra)
     if state == "resume":
         cmd += ["--resume", os.path.join(run_dir, "checkpoint.pt")]
-    log = open(os.path.join(run_dir, "stdout.log"), "a")
-    log.write(f"$ {shlex.join(cmd)}\n")
+    path = os.path.join(run_dir, "stdout.log")
+    log = open(path, "a")
+    log.write(("" if ends_a_line(path) else "\n") + f"$ {shlex.join(cmd)}\n")  # a launch's first line
     log.flush()
     proc = subprocess.Popen(cmd, cwd=workdir, stdout=log, stderr=subprocess.STDOUT)
     log.close()

@@ -113,6 +113,27 @@ def test_a_resumed_run_records_no_optimal_crossing_for_one_episode_length(module
     assert seen == [step + 2 * module.gym.make(env_id).unwrapped.max_steps]
 
 
+def test_a_resumed_run_that_had_reached_the_optimal_return_says_so_again(tmp_path, monkeypatch, capsys):
+    """run_grid --stop-at-optimal reads the line of the last launch only; and the window's clean
+    count starts again at the resume."""
+    monkeypatch.chdir(tmp_path)
+    path = checkpoint_of(pc, tmp_path)
+    state = pc.load_checkpoint(path)
+    state["tracker"].update(frames_to_optimal=96, optimal=0.5, clean=7)
+    pc.save_checkpoint(str(path), state)
+    clean = []
+    real_init = pc.Run.__init__
+
+    def init(self, *a, **k):
+        real_init(self, *a, **k)
+        clean.append(self.tracker.clean)
+
+    monkeypatch.setattr(pc.Run, "__init__", init)
+    capsys.readouterr()
+    assert isinstance(run_main(pc, SMALL + ["--total-timesteps", "256", "--resume", str(path)]), dict)
+    assert "optimal return 0.5 reached at step 96\n" in capsys.readouterr().out and clean == [0]
+
+
 def same_state(a, b):
     """Nested equality of checkpoint contents (tensors, arrays, NaN-safe floats, lists, dicts)."""
     if isinstance(a, dict):

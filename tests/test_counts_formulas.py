@@ -110,10 +110,10 @@ def test_optimal_tracker_needs_a_full_window():
 def test_optimal_tracker_counts_only_a_window_ended_after_hold_until():
     tr = pc.OptimalTracker(0.8, window=2)
     tr.hold_until = 100  # as a resume sets it
-    for step in (10, 20, 99):
+    for step in (10, 20, 99, 100):  # 100: a first episode that ran into the time limit, held too
         tr.add(1.0, 10, step)
     assert tr.frames_to_optimal is None and tr.frames_to_95 is None and tr.mean_return() == 1.0
-    tr.add(1.0, 10, 100)  # the window still holds an episode that ended before hold_until
+    tr.add(1.0, 10, 101)  # the window still holds an episode that ended at hold_until
     assert tr.frames_to_optimal is None
     tr.add(1.0, 10, 110)
     assert tr.frames_to_optimal == 110 and tr.frames_to_95 == 110

@@ -92,6 +92,21 @@ def test_runner_reads_the_optimal_line_of_the_last_launch_only(tmp_path):
     assert not run_grid.reached_optimal(str(tmp_path))  # that was an earlier launch
 
 
+def test_runner_starts_a_launch_on_a_new_line(tmp_path, monkeypatch):
+    """A run killed mid-line (SIGKILL, out of memory) leaves no newline: the next launch's header
+    must still start a line, or reached_optimal would read an earlier launch's."""
+    run = run_grid.Run("x", "ppo_counts.py", "MiniGrid-Empty-5x5-v0", 1, 1000)
+    run_dir = tmp_path / "runs" / run.name("g")
+    run_dir.mkdir(parents=True)
+    (run_dir / "stdout.log").write_text("$ python a\noptimal return 0.9 reached at step 4,096\n[ 9.0%] ste")
+    monkeypatch.setattr(run_grid.subprocess, "Popen", lambda *a, **k: None)
+    run_grid.start(run, "g", str(tmp_path), 1, "python", ())
+    assert (run_dir / "stdout.log").read_text().splitlines()[-1].startswith("$ python ")
+    assert not run_grid.reached_optimal(str(run_dir))
+    run_grid.start(run, "g", str(tmp_path), 1, "python", ())  # after a whole line: no blank one
+    assert "" not in (run_dir / "stdout.log").read_text().splitlines()
+
+
 def test_runner_signals_a_run_that_reached_the_optimal_return_once(tmp_path, monkeypatch):
     """A second SIGTERM would stop the script at once, before its summary is written."""
     class SlowToStop:  # still running for a few polls after the signal
