@@ -1081,8 +1081,10 @@ class ConfigError(Exception):
     """Bad input, reported in one line before any heavy work starts."""
 
 
-RESUME_MUST_MATCH = ("setup", "spawn", "critic", "curiosity", "curiosity_type", "curiosity_input",
-                     "tree_filter", "num_envs_per_agent", "num_steps", "rnd_features")
+RUN_OPTIONS = (  # what a --resume may change
+    "total_episodes", "total_timesteps", "resume", "run_name", "exp_name", "save_model",
+    "checkpoint_interval", "progress_interval", "map_interval", "capture_video", "save_images", "track",
+    "wandb_project_name", "wandb_entity", "torch_threads", "map_dir")
 
 
 def resolve_args(args):
@@ -1131,8 +1133,8 @@ def resolve_args(args):
         if not os.path.isfile(args.resume):
             raise ConfigError(f"--resume: no checkpoint at {args.resume}")
         saved = load_checkpoint(args.resume)["args"]
-        for name in RESUME_MUST_MATCH:
-            if saved[name] != getattr(args, name):
+        for name in saved:  # the restored optimizers and trackers hold the old setup: it must match
+            if name not in RUN_OPTIONS and getattr(args, name, saved[name]) != saved[name]:
                 raise ConfigError(f"--resume: the checkpoint has --{name.replace('_', '-')} {saved[name]}, "
                                   f"this run {getattr(args, name)}; resume with the same setup")
     if not os.path.exists(STOCK_WAD):

@@ -12,15 +12,15 @@ RAPID as in D. Zha et al. (2021). The on-policy part is ppo_bebold.py's.
     L_BC = - E_{(o, a) ~ buffer} [log pi(a | o)]                                         (Eq. 2.26)
 
 Every finished episode is ranked into a buffer of the best --buffer-size transitions (o_t, a_t) by
-its score; an off-policy update is --bc-updates-per-episode behaviour-cloning steps, one for each
-finished episode (--bc-schedule episode, RAPID) or b per a PPO updates (--bc-schedule ratio
---bc-ratio a:b, Figs. 5.7, 5.9); xi, off-policy updates per PPO update, is logged (Table 5.1).
+its score; an off-policy update is --bc-updates-per-episode BC steps, one per finished episode once
+the buffer holds a BC batch (RAPID), or b per a PPO updates (--bc-schedule ratio --bc-ratio a:b,
+Figs. 5.7, 5.9); xi, off-policy updates per PPO update, is logged (Table 5.1).
 
 Where it differs from the thesis and RAPID's code (the why in docs/rapid_bebold.md): the PPO of
 ppo_bebold.py (16 x 128 steps, 16 minibatches of 128, lr 3e-4, c1 0.25); the episodes of a rollout are
-ranked and cloned after its PPO update, not mid-rollout; BC has its own Adam (lr 1e-4, no clip,
-as the thesis's and RAPID's code). RAPID's original PPO: --num-envs 1 --num-steps 128
---num-minibatches 4 --learning-rate 1e-4
+ranked and cloned after its PPO update, not mid-rollout; BC has its own Adam (lr 1e-4, no clip, as
+the thesis's and RAPID's code; --anneal-lr leaves it). The thesis's ch. 5 PPO (Sec. 5.3.2): --num-envs 1
+--num-steps 128 --num-minibatches 4 --learning-rate 1e-4 --activation tanh --vf-coef 0.5
 
 Usage:  python ppo_rapid_bebold.py --env MiniGrid-MultiRoom-N7-S8-v0
 Docs:   docs/rapid_bebold.md. The appendix: checks, the BC ratio schedule, envs, checkpoints, logging.
@@ -404,7 +404,7 @@ def ppo_update(agent, optimizer, args, b, device):
 
 
 def train(args):
-    run_dir, ckpt = open_run(args, resume_keys=("network", "im", "count_key", "num_levels", "buffer_size"))
+    run_dir, ckpt = open_run(args)
     device = seeded_device(args)  # seeds python, numpy and torch (as CleanRL's ppo.py)
 
     envs = make_envs(args, run_dir)  # obs: the 7x7x3 view's codes; info["level"]: the level's hash
@@ -702,7 +702,7 @@ def make_env(env_id, idx, args, run_dir):
             env = gym.make(env_id)
         if args.num_levels > 0:
             env = FixedLevels(env, level_seeds(args.seed, args.num_levels))
-        env = LevelId(env)  # RAPID's buffer measures its levels' diversity with it
+        env = LevelId(env)  # the buffer's logged level diversity (ranking never uses it)
         env = ImgObsWrapper(env)  # the 7x7x3 egocentric view as raw integer codes
         if args.count_key == "grid":
             env = FullStateKey(env)
@@ -785,6 +785,9 @@ POSITIVE = ("num_envs", "num_steps", "num_minibatches", "update_epochs", "total_
             "checkpoint_interval", "learning_rate", "adam_eps", "progress_interval", "target_kl",
             "optimal_return")
 NOT_NEGATIVE = ("ent_coef", "vf_coef", "clip_coef", "max_grad_norm", "beta", "eval_episodes", "torch_threads")
+RUN_OPTIONS = ("total_timesteps", "resume", "run_name", "exp_name", "save_model", "checkpoint_interval",
+               "progress_interval", "eval_episodes", "capture_video", "track", "wandb_project_name",
+               "wandb_entity", "torch_threads", "cuda")  # what a --resume may change
 
 
 class ConfigError(Exception):
@@ -841,14 +844,14 @@ def _replace(args, **changes):
     return type(args)(**{**asdict(args), **changes})
 
 
-def open_run(args, resume_keys):
+def open_run(args):
     """The run's folder (new, or the checkpoint's with --resume) and the checkpoint (or None)."""
     ckpt = load_checkpoint(args.resume) if args.resume else None
-    if ckpt is not None:
-        for key in ("env_id", "num_envs", "num_steps") + tuple(resume_keys):
-            if ckpt["args"][key] != getattr(args, key):
-                raise ConfigError(f"--resume: the checkpoint has {key}={ckpt['args'][key]!r}, "
-                                  f"this run {getattr(args, key)!r}")
+    if ckpt is not None:  # the restored optimizers, buffers and tracker hold the old setup: it must match
+        for key, saved in ckpt["args"].items():
+            if key not in RUN_OPTIONS and getattr(args, key, saved) != saved:
+                raise ConfigError(f"--resume: the checkpoint has {key}={saved!r}, this run "
+                                  f"{getattr(args, key)!r} (a resume may change only run-management options)")
         run_dir = os.path.dirname(os.path.abspath(args.resume))
     else:
         run_name = args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"

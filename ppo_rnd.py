@@ -366,9 +366,7 @@ def ppo_update(agent, optimizer, args, b, device):
 
 
 def train(args):
-    run_dir, ckpt = open_run(args, resume_keys=("network", "im_network", "im_thesis_nets", "beta_schedule",
-                                                "episodic_scaling", "count_key", "int_reward_norm",
-                                                "rnd_obs_norm"))
+    run_dir, ckpt = open_run(args)
     device = seeded_device(args)  # seeds python, numpy and torch (as CleanRL's ppo.py)
 
     envs = make_envs(args, run_dir)  # --num-envs envs in this process; obs: the 7x7x3 view's raw codes
@@ -756,6 +754,9 @@ POSITIVE = ("num_envs", "num_steps", "num_minibatches", "update_epochs", "total_
             "checkpoint_interval", "learning_rate", "adam_eps", "progress_interval", "target_kl",
             "optimal_return")
 NOT_NEGATIVE = ("ent_coef", "vf_coef", "clip_coef", "max_grad_norm", "beta", "eval_episodes", "torch_threads")
+RUN_OPTIONS = ("total_timesteps", "resume", "run_name", "exp_name", "save_model", "checkpoint_interval",
+               "progress_interval", "eval_episodes", "capture_video", "track", "wandb_project_name",
+               "wandb_entity", "torch_threads", "cuda")  # what a --resume may change
 
 
 class ConfigError(Exception):
@@ -812,14 +813,14 @@ def _replace(args, **changes):
     return type(args)(**{**asdict(args), **changes})
 
 
-def open_run(args, resume_keys):
+def open_run(args):
     """The run's folder (new, or the checkpoint's with --resume) and the checkpoint (or None)."""
     ckpt = load_checkpoint(args.resume) if args.resume else None
-    if ckpt is not None:
-        for key in ("env_id", "num_envs", "num_steps") + tuple(resume_keys):
-            if ckpt["args"][key] != getattr(args, key):
-                raise ConfigError(f"--resume: the checkpoint has {key}={ckpt['args'][key]!r}, "
-                                  f"this run {getattr(args, key)!r}")
+    if ckpt is not None:  # the restored optimizers, buffers and tracker hold the old setup: it must match
+        for key, saved in ckpt["args"].items():
+            if key not in RUN_OPTIONS and getattr(args, key, saved) != saved:
+                raise ConfigError(f"--resume: the checkpoint has {key}={saved!r}, this run "
+                                  f"{getattr(args, key)!r} (a resume may change only run-management options)")
         run_dir = os.path.dirname(os.path.abspath(args.resume))
     else:
         run_name = args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"

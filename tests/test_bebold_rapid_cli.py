@@ -167,6 +167,8 @@ def test_rapid_resume_carries_the_buffer_on(tmp_path, monkeypatch):
     assert after["update"] == 4 and after["buffer"]["next_episode"] > n_episodes
     assert after["totals"]["offpolicy"] >= ckpt["totals"]["offpolicy"] > 0
     assert run_main(pr, first + ["--total-timesteps", "768", "--resume", str(path), "--im", "counts"]) == 2
+    # the buffer's scores were ranked with the checkpoint's w: a resume must not rank on with other w
+    assert run_main(pr, first + ["--total-timesteps", "768", "--resume", str(path), "--w1", "0.5"]) == 2
 
 
 @pytest.mark.parametrize("module", [pb, pr])

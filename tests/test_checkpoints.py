@@ -56,6 +56,21 @@ def test_a_checkpoint_with_pickled_objects_is_refused_in_one_line(module, tmp_pa
     assert len(err) == 1 and "holds more than tensors" in err[0], err
 
 
+@pytest.mark.parametrize("module", [pc, pb, pr, prnd, pride, picm, ph], ids=lambda m: m.__name__)
+def test_a_resume_refuses_any_other_setup_but_may_change_run_options(module, tmp_path, monkeypatch, capsys):
+    """The restored optimizers keep the checkpoint's learning rate, its buffers and trackers the old
+    setup: a resume that changes any training option would mix two setups under the new config.json."""
+    monkeypatch.chdir(tmp_path)
+    path = checkpoint_of(module, tmp_path)
+    argv = (HETERO + ["--map-dir", str(tmp_path / "maps")]) if module is ph else SMALL + EXTRA[module]
+    capsys.readouterr()
+    assert run_main(module, argv + ["--resume", str(path), "--learning-rate", "0.001"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--resume: the checkpoint has" in err[0] and "learning" in err[0], err
+    more = ["--total-timesteps", "32" if module is ph else "256", "--progress-interval", "5"]
+    assert isinstance(run_main(module, argv + more + ["--resume", str(path)]), dict)
+
+
 def rng_now():
     import random
     return {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state().clone()}
