@@ -16,9 +16,9 @@ N counts the 7x7x3 egocentric view (``--count-key grid``: the full grid state), 
 within the episode (cleared when it ends); the reset observation is not counted. One value head
 learns the combined return with one GAE (Eq. 2.18); clipped PPO (Eq. 2.22).
 
-PPO defaults are the thesis's ch. 4 values: 16 envs x 128 steps, 4 epochs, minibatch 256, lr 1e-4,
-gamma 0.99, lambda 0.95, clip 0.2, c2 0.0005, grad norm 0.5. Where this file differs from the
-thesis and its code (the why in docs/counts.md):
+PPO defaults are the thesis's ch. 4 values (Sec. 4.3.2; lr and grad norm from its code): 16 envs
+x 128 steps, 4 epochs, minibatch 256, lr 1e-4, gamma 0.99, lambda 0.95, clip 0.2, c2 0.0005, grad
+norm 0.5. Where this file differs from the thesis and its code (the why in docs/counts.md):
 - c1 (Eq. 2.22) is 0.25 on (V - V_target)^2 (CleanRL's 0.5 x 1/2 MSE), not 0.5 (``--vf-coef 0.5``);
 - counts are updated at every step, not once per rollout;
 - r is not divided by (1 + beta) (``--divide-by-one-plus-beta`` does, as that code).
@@ -69,7 +69,7 @@ class Args:
     gae_lambda: float = 0.95  # the lambda of the generalized advantage estimation
     num_minibatches: int = 8  # minibatches per epoch (must divide num_envs * num_steps; 8 of 256 frames)
     update_epochs: int = 4  # the K epochs to update the policy
-    norm_adv: bool = False  # normalise advantages per minibatch (off: the thesis's ch. 4; CleanRL: on)
+    norm_adv: bool = False  # normalise advantages per minibatch (off: the thesis's ch. 4 code; CleanRL: on)
     clip_coef: float = 0.2  # the surrogate clipping coefficient
     clip_vloss: bool = False  # clip the value loss, as OpenAI baselines' ppo2 (not in the PPO paper)
     ent_coef: float = 0.0005  # coefficient of the entropy bonus

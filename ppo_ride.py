@@ -15,10 +15,10 @@ The bonuses of a rollout are computed in one batch when it ends; after the PPO u
 dynamics take --im-epochs steps on the whole rollout with their own Adam. One value head.
 
 PPO defaults are ppo_counts.py's (the thesis's ch. 4 values but c1). Where this file differs from the
-thesis's code (the why in docs/ride.md): the bonus is normalised by Eq. 3.6 by default (that code
-has none; --no-int-reward-norm); the embedding's input is scaled to [0, 1]. The thesis's ch. 4
+thesis's code (the why in docs/ride.md): the bonus is normalised by Eq. 3.6 by default (for now; that
+code has none; --no-int-reward-norm); the embedding's input is scaled to [0, 1]. The thesis's ch. 4
 setting (the grids'): --no-int-reward-norm --im-thesis-nets --vf-coef 0.5 (with the adaptive beta
-also --adaptive-raw-bonus)
+also --adaptive-raw-bonus).
 
 Usage:  python ppo_ride.py --env MiniGrid-KeyCorridorS3R3-v0
 Docs:   docs/ride.md. The appendix: checks, envs, beta schedules, running statistics, checkpoints, logging.
@@ -76,7 +76,7 @@ class Args:
     gae_lambda: float = 0.95  # the lambda of the generalized advantage estimation
     num_minibatches: int = 8  # minibatches per epoch (must divide num_envs * num_steps; 8 of 256 frames)
     update_epochs: int = 4  # the K epochs to update the policy
-    norm_adv: bool = False  # normalise advantages per minibatch (off: the thesis's ch. 4; CleanRL: on)
+    norm_adv: bool = False  # normalise advantages per minibatch (off: the thesis's ch. 4 code; CleanRL: on)
     clip_coef: float = 0.2  # the surrogate clipping coefficient
     clip_vloss: bool = False  # clip the value loss, as OpenAI baselines' ppo2 (not in the PPO paper)
     ent_coef: float = 0.0005  # coefficient of the entropy bonus

@@ -76,7 +76,7 @@ class Args:
     gae_lambda: float = 0.95  # the lambda of the generalized advantage estimation
     num_minibatches: int = 8  # minibatches per epoch (must divide num_envs * num_steps; 8 of 256 frames)
     update_epochs: int = 4  # the K epochs to update the policy
-    norm_adv: bool = False  # normalise advantages per minibatch (off: the thesis's ch. 4; CleanRL: on)
+    norm_adv: bool = False  # normalise advantages per minibatch (off: the thesis's ch. 4 code; CleanRL: on)
     clip_coef: float = 0.2  # the surrogate clipping coefficient
     clip_vloss: bool = False  # clip the value loss, as OpenAI baselines' ppo2 (not in the PPO paper)
     ent_coef: float = 0.0005  # coefficient of the entropy bonus
