@@ -510,7 +510,7 @@ def train(args):  # args arrive resolved (resolve_args): the preset and the setu
         obs.append(o)
         pos.append(np.stack([info["x"], info["y"]], axis=1))
         starts.append(np.ones(N, bool))  # the next step is an episode's first
-    if rnd is not None and args.obs_norm_init_steps > 0:  # Eq. 3.7 statistics from random play
+    if rnd is not None and args.obs_norm_init_steps > 0 and not args.resume:  # Eq. 3.7 stats, random play
         for k in range(2):
             envs[k].action_space.seed(args.seed + k)  # so that the same seed gives the same run
             for _ in range(args.obs_norm_init_steps):
@@ -706,6 +706,14 @@ def special_box(setup):
     return next(box[:4] for box in CORRIDORS[setup] if box[4] != "open")
 
 
+def in_shortcut(x, y, setup):
+    """Inside the special section: Setups 1, 2 the low section, give or take a player's radius (16)
+    of the corridor around it; Setup 3 the door's block itself, which a player can enter only once
+    it is lowered (with a margin, touching the closed door or the right room's west wall, on the
+    long route, would count)."""
+    return in_box(x, y, special_box(setup), margin=16.0 if setup != 3 else 0.0)
+
+
 def in_box(x, y, box, margin=0.0):
     x0, x1, y0, y1 = box
     return x0 - margin <= x <= x1 + margin and y0 <= y <= y1
@@ -731,7 +739,7 @@ def resize_matrices(size):
 
 
 class MyWayHome(gym.Env):
-    """One agent in one game. info: x, y (after the step), shortcut (inside the low/door section),
+    """One agent in one game. info: x, y (after the step), shortcut (in_shortcut),
     special (this step cannot be reproduced by the non-skilled agent: Setups 1, 2 inside the low
     section; Setup 3 the door started to open)."""
 
@@ -744,7 +752,6 @@ class MyWayHome(gym.Env):
         self.actions = ACTIONS + ([SPECIAL[setup]] if skilled else [])
         self.action_space = gym.spaces.Discrete(len(self.actions))
         self.observation_space = gym.spaces.Box(0.0, 1.0, (size, size), np.float32)
-        self.box = special_box(setup)
         game = vizdoom.DoomGame()
         game.set_doom_scenario_path(wad)
         game.set_doom_map("map01")
@@ -793,7 +800,7 @@ class MyWayHome(gym.Env):
             frame, (x, y), door = np.zeros_like(self.last[0]), GOAL_XY[self.setup], self.last[3]
         else:
             frame, x, y, door = self._read()
-        shortcut = in_box(x, y, self.box, margin=16.0)
+        shortcut = in_shortcut(x, y, self.setup)
         special = shortcut if self.setup != 3 else (door > door_before and door_before <= 0.0)
         info = {"x": x, "y": y, "shortcut": shortcut, "special": bool(special)}
         return frame, float(reward), terminated, False, info

@@ -71,6 +71,21 @@ def test_a_resume_refuses_any_other_setup_but_may_change_run_options(module, tmp
     assert isinstance(run_main(module, argv + more + ["--resume", str(path)]), dict)
 
 
+def test_a_resumed_hetero_run_does_not_warm_rnds_statistics_again(tmp_path, monkeypatch):
+    """The Eq. 3.7 statistics come back with the checkpoint; random play before the first rollout
+    (batches of one frame per game) would add to them again."""
+    monkeypatch.chdir(tmp_path)
+    path = checkpoint_of(ph, tmp_path)
+    seen, observe = [], ph.RNDCuriosity.observe
+    monkeypatch.setattr(ph.RNDCuriosity, "observe", lambda self, k, f: (seen.append(len(f)), observe(self, k, f)))
+    argv = HETERO + ["--map-dir", str(tmp_path / "maps"), "--total-timesteps", "32"]
+    assert isinstance(run_main(ph, argv + ["--resume", str(path)]), dict)
+    assert seen and 2 not in seen  # 2 games per agent: a warm-up batch
+    seen.clear()
+    assert isinstance(run_main(ph, argv + ["--run-name", "fresh"]), dict)
+    assert 2 in seen
+
+
 def rng_now():
     import random
     return {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state().clone()}

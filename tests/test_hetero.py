@@ -505,6 +505,15 @@ def test_the_shortcut_is_shorter_for_the_skilled_agent_only(setup, tmp_path):
     assert walking_distance(m, start, goal, skilled=True) < 0.85 * normal  # crouching counted at half speed
 
 
+def test_setup_3_counts_through_the_corridor_only_inside_the_lowered_block():
+    # a player (radius 16) touching the closed block from the middle-right room, or hugging the right
+    # room's west wall on the long route, is not through the corridor; inside the block it is
+    assert not ph.in_shortcut(752.0, -176.0, 3) and not ph.in_shortcut(976.0, -176.0, 3)
+    assert ph.in_shortcut(864.0, -176.0, 3) and ph.in_shortcut(770.0, -160.0, 3)
+    # Setups 1, 2: the low section give or take a radius of the corridor around it
+    assert ph.in_shortcut(820.0, -176.0, 1) and not ph.in_shortcut(790.0, -176.0, 1)
+
+
 def test_agent_tracker_table_3_3_metrics():
     tr = ph.AgentTracker()
     tr.add(True, False, 300)
