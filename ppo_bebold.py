@@ -232,8 +232,8 @@ class BeBoldBonus:
 
 # [shared:ppo] -------------------------------------------------------------------------------
 def compute_gae(rewards, values, dones, bootstrap, next_value, gamma, gae_lambda):
-    """GAE (Eq. 2.18) over a (T, N) rollout. dones[t]: the episode ended with step t (CleanRL's
-    ppo.py reads dones[t + 1] instead); bootstrap[t]: V(real last obs) where it was a truncation,
+    """GAE (Eq. 2.18) over a (T, N) rollout. dones[t]: the episode ended with step t (this dones[t]
+    is CleanRL's ppo.py's dones[t + 1]); bootstrap[t]: V(real last obs) where it was a truncation,
     else 0 (a terminal is not bootstrapped; ppo.py bootstraps neither); next_value: V(s_T).
     Returns (advantages, returns), both (T, N) float32."""
     T = rewards.shape[0]
@@ -323,7 +323,7 @@ def train(args):
     # A resumed run starts new episodes (those in flight are not saved), on other levels or draws
     next_obs, infos = envs.reset(seed=env_seeds(args.seed, N, offset=7919 * update))
     for i, key in enumerate(state_keys(args, next_obs, [None] * N, infos)):
-        bebold.start(i, key)  # BeBold counts the first state of every episode (s_t of its first step)
+        bebold.start(i, key)  # counted, so that N(s_t) of the first step is defined (a choice here)
     while update < num_updates and not run.stop:
         update += 1
         if args.anneal_lr:

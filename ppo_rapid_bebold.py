@@ -342,8 +342,8 @@ def bc_update(agent, optimizer, buffer, batch_size, max_grad_norm, device):
 
 # [shared:ppo] -------------------------------------------------------------------------------
 def compute_gae(rewards, values, dones, bootstrap, next_value, gamma, gae_lambda):
-    """GAE (Eq. 2.18) over a (T, N) rollout. dones[t]: the episode ended with step t (CleanRL's
-    ppo.py reads dones[t + 1] instead); bootstrap[t]: V(real last obs) where it was a truncation,
+    """GAE (Eq. 2.18) over a (T, N) rollout. dones[t]: the episode ended with step t (this dones[t]
+    is CleanRL's ppo.py's dones[t + 1]); bootstrap[t]: V(real last obs) where it was a truncation,
     else 0 (a terminal is not bootstrapped; ppo.py bootstraps neither); next_value: V(s_T).
     Returns (advantages, returns), both (T, N) float32."""
     T = rewards.shape[0]
