@@ -581,8 +581,11 @@ def open_run(args):
     """The run's folder (new, or the checkpoint's with --resume) and the checkpoint (or None)."""
     ckpt = load_checkpoint(args.resume) if args.resume else None
     if ckpt is not None:  # the restored optimizers, buffers and tracker hold the old setup: it must match
+        # F, the frame budget, is part of the setup where the lr decay or Eq. 4.7's beta_t reads it
+        frames_used = args.anneal_lr or getattr(args, "beta_schedule", None) == "parametric"
+        may_change = [o for o in RUN_OPTIONS if not (frames_used and o == "total_timesteps")]
         for key, saved in ckpt["args"].items():
-            if key not in RUN_OPTIONS and getattr(args, key, saved) != saved:
+            if key not in may_change and getattr(args, key, saved) != saved:
                 raise ConfigError(f"--resume: the checkpoint has {key}={saved!r}, this run "
                                   f"{getattr(args, key)!r} (a resume may change only run-management options)")
         run_dir = os.path.dirname(os.path.abspath(args.resume))

@@ -71,6 +71,20 @@ def test_a_resume_refuses_any_other_setup_but_may_change_run_options(module, tmp
     assert isinstance(run_main(module, argv + more + ["--resume", str(path)]), dict)
 
 
+@pytest.mark.parametrize("module,flags", [(pc, ["--beta-schedule", "parametric"]), (pb, ["--anneal-lr"])],
+                         ids=["parametric_beta", "anneal_lr"])
+def test_a_resume_keeps_the_frame_budget_where_the_run_reads_it(module, flags, tmp_path, monkeypatch, capsys):
+    """Eq. 4.7's beta_t and the lr decay read F = --total-timesteps: a new F on resume would jump them."""
+    monkeypatch.chdir(tmp_path)
+    argv = SMALL + flags
+    assert isinstance(run_main(module, argv + ["--run-name", "c", "--save-model"]), dict)
+    path = str(tmp_path / "runs" / "c" / "checkpoint.pt")
+    capsys.readouterr()
+    assert run_main(module, argv + ["--total-timesteps", "256", "--resume", path]) == 2
+    assert "total_timesteps" in capsys.readouterr().err
+    assert isinstance(run_main(module, argv + ["--progress-interval", "5", "--resume", path]), dict)
+
+
 def test_a_resumed_hetero_run_does_not_warm_rnds_statistics_again(tmp_path, monkeypatch):
     """The Eq. 3.7 statistics come back with the checkpoint; random play before the first rollout
     (batches of one frame per game) would add to them again."""
