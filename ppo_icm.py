@@ -11,7 +11,7 @@ features) and RIDE's models and losses.
     L_phi = 10 ||f(phi(s), a) - phi(s')||_2 + 0.1 CE(g(phi(s), phi(s')), a)       (RIDE's code)
 
 The bonus is the forward model's prediction error in the embedding phi (--im-network: default or
-the FC-64 nets of Sec. 4.2.3), which the inverse model keeps from collapsing. A rollout's bonuses
+the FC-64 nets of Sec. 4.3.2), which the inverse model keeps from collapsing. A rollout's bonuses
 are computed in one batch when it ends; after the PPO update phi and the models take --im-epochs
 steps on the whole rollout with their own Adam. One value head, one GAE (Eq. 2.18).
 --int-reward-norm divides by sigma(G_int) (Eq. 3.6); off, as the thesis's ch. 4 runs (no ICM run
@@ -273,7 +273,7 @@ class Dynamics(nn.Module):
     """An embedding phi (--im-network) shaped by two models (ICM/RIDE, thesis Figs. 2.9, 4.1): forward
     f(phi(s), onehot a) -> phi(s'), inverse g(phi(s), phi(s')) -> a; hidden layers 256 (default,
     as RIDE) or 64-64 (lightweight: "this dual FC-64 architecture also applies to the embedding
-    networks", Sec. 4.2.3; Table 4.4's 12,928 and 12,871 parameters), ReLU."""
+    networks", Sec. 4.3.2; Table 4.4's 12,928 and 12,871 parameters), ReLU."""
 
     def __init__(self, obs_shape, n_actions, im_network="default", thesis_nets=False):
         super().__init__()

@@ -281,7 +281,7 @@ class Dynamics(nn.Module):
     """An embedding phi (--im-network) shaped by two models (ICM/RIDE, thesis Figs. 2.9, 4.1): forward
     f(phi(s), onehot a) -> phi(s'), inverse g(phi(s), phi(s')) -> a; hidden layers 256 (default,
     as RIDE) or 64-64 (lightweight: "this dual FC-64 architecture also applies to the embedding
-    networks", Sec. 4.2.3; Table 4.4's 12,928 and 12,871 parameters), ReLU."""
+    networks", Sec. 4.3.2; Table 4.4's 12,928 and 12,871 parameters), ReLU."""
 
     def __init__(self, obs_shape, n_actions, im_network="default", thesis_nets=False):
         super().__init__()
