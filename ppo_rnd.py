@@ -88,7 +88,7 @@ class Args:
 
     # Environment
     env_id: Annotated[str, tyro.conf.arg(aliases=("--env",))] = "MiniGrid-MultiRoom-N7-S4-v0"  # MiniGrid id
-    total_timesteps: int = 5_000_000  # total environment frames of the run
+    total_timesteps: int = 5_000_000  # frames of the run; F of Eq. 4.7 (the thesis's grids: 2e7 to 5e7)
     num_envs: int = 16  # the number of parallel environments
     num_steps: int = 128  # the number of steps per env in each rollout
     optimal_return: Optional[float] = None  # the optimal 100-episode mean return (default: OPTIMAL_RETURNS)
