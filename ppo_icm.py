@@ -793,8 +793,12 @@ class Run:
             random.setstate(ckpt["rng"]["python"])
             np.random.set_state(ckpt["rng"]["numpy"])
             torch.set_rng_state(ckpt["rng"]["torch"])
-        self.files = {name: open(os.path.join(run_dir, name + ".jsonl"), "a" if ckpt else "w")
-                      for name in ("metrics", "timing")}
+        self.files = {}
+        for name in ("metrics", "timing"):
+            path = os.path.join(run_dir, name + ".jsonl")
+            if ckpt is not None and os.path.exists(path):
+                keep_rows_until(path, self.global_step)  # this run logs the updates after it again
+            self.files[name] = open(path, "a" if ckpt else "w")
         self.wandb = None
         if args.track:
             import wandb
@@ -967,6 +971,22 @@ def parameter_count(module):
 def explained_variance(y_pred, y_true):
     var_y = np.var(y_true)
     return float("nan") if var_y == 0 else float(1 - np.var(y_true - y_pred) / var_y)
+
+
+def keep_rows_until(path, global_step):
+    """Drops a log's rows after the checkpoint's step: a killed run may have logged past its last
+    checkpoint, its last line perhaps half written."""
+    kept = []
+    with open(path) as f:
+        for line in f:
+            try:
+                if json.loads(line)["global_step"] > global_step:
+                    break
+            except ValueError:  # a half-written line
+                break
+            kept.append(line if line.endswith("\n") else line + "\n")
+    with open(path, "w") as f:
+        f.writelines(kept)
 
 
 def save_checkpoint(path, state):

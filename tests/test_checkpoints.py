@@ -85,6 +85,25 @@ def test_a_resume_keeps_the_frame_budget_where_the_run_reads_it(module, flags, t
     assert isinstance(run_main(module, argv + ["--progress-interval", "5", "--resume", path]), dict)
 
 
+@pytest.mark.parametrize("module", [pc, pr], ids=lambda m: m.__name__)
+def test_a_resume_drops_the_rows_a_killed_run_logged_after_its_checkpoint(module, tmp_path, monkeypatch):
+    """A run killed after its last checkpoint had logged more updates (the last line perhaps half
+    written); the resumed run logs them again, so the logs must not hold them twice."""
+    import json
+
+    monkeypatch.chdir(tmp_path)
+    path = checkpoint_of(module, tmp_path)
+    for name in ("metrics", "timing"):
+        log = tmp_path / "runs" / "c" / f"{name}.jsonl"
+        log.write_text(log.read_text() + json.dumps({"global_step": 192, "stale": 1}) + '\n{"global_st')
+    more = SMALL + EXTRA[module] + ["--total-timesteps", "256", "--resume", str(path)]
+    assert isinstance(run_main(module, more), dict)
+    for name in ("metrics", "timing"):
+        rows = [json.loads(line) for line in (tmp_path / "runs" / "c" / f"{name}.jsonl").read_text().splitlines()]
+        steps = [r["global_step"] for r in rows]
+        assert steps == sorted(steps) and steps[-1] == 256 and not any("stale" in r for r in rows), steps
+
+
 def test_a_resumed_hetero_run_does_not_warm_rnds_statistics_again(tmp_path, monkeypatch):
     """The Eq. 3.7 statistics come back with the checkpoint; random play before the first rollout
     (batches of one frame per game) would add to them again."""
