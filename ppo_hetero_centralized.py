@@ -182,7 +182,8 @@ class Critic(nn.Module):
     """kind independent: (V_ext, V_int) of shape (B, 1) each; centralized / uvfa: Q_ext and Q_int
     over the union of actions, (B, 5) each. recurrent (uvfa; independent in Setup 3, as the
     thesis's code): fed a_t, the action chosen at s_t (one-hot, and the agent id for uvfa), into an
-    LSTM(128); it takes sequences (T, N, ...) with the LSTM state of their first step."""
+    LSTM(128); it takes sequences (T, N, ...) with the LSTM state of their first step, and gives
+    (T, N, 1) or (T, N, 5)."""
 
     def __init__(self, kind, bf16=False, recurrent=None):
         super().__init__()
