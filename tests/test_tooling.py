@@ -50,6 +50,19 @@ def test_runner_runs_a_grid_and_skips_finished_runs(tmp_path, capsys):
     assert capsys.readouterr().out.count("skip") == 2
 
 
+def test_a_finished_run_whose_budget_is_not_a_whole_number_of_batches_is_done(tmp_path):
+    # 3M frames in batches of 128 end at 2,999,936: relaunched, such a run was resumed for nothing,
+    # and the empty launch's summary (wall time 0, SPS 0) replaced the run's
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "checkpoint.pt").write_bytes(b"")
+    summary = {"interrupted": False, "global_step": 2_999_936, "total_timesteps": 3_000_000}
+    (run / "summary.json").write_text(json.dumps(summary))
+    assert run_grid.status(str(run)) == "done"
+    (run / "summary.json").write_text(json.dumps({**summary, "interrupted": True}))
+    assert run_grid.status(str(run)) == "resume"
+
+
 def test_runner_resumes_an_interrupted_run(tmp_path, capsys):
     grid = tiny_grid(tmp_path, budget=512)
     run = tmp_path / "runs" / "tiny" / "counts" / "MiniGrid-Empty-5x5-v0__seed1"
