@@ -1092,7 +1092,7 @@ class ConfigError(Exception):
 RUN_OPTIONS = (  # what a --resume may change
     "total_episodes", "total_timesteps", "resume", "run_name", "exp_name", "save_model",
     "checkpoint_interval", "progress_interval", "map_interval", "capture_video", "save_images", "track",
-    "wandb_project_name", "wandb_entity", "torch_threads", "map_dir")
+    "wandb_project_name", "wandb_entity", "torch_threads", "map_dir", "bf16")  # bf16: AMX or not
 
 
 def resolve_args(args):
@@ -1354,8 +1354,15 @@ class RunLogger:
         path = os.path.join(run_dir, "metrics.jsonl")
         if resume_update is not None and os.path.exists(path):
             # lines after the checkpoint were logged by the run that stopped; this run redoes them
+            kept = []
             with open(path) as f:
-                kept = [line for line in f if line.strip() and json.loads(line)["update"] <= resume_update]
+                for line in f:
+                    try:
+                        if json.loads(line)["update"] > resume_update:
+                            break
+                    except (ValueError, TypeError, KeyError):  # a half-written line
+                        break
+                    kept.append(line if line.endswith("\n") else line + "\n")
             with open(path, "w") as f:
                 f.writelines(kept)
         self.metrics = open(path, "a" if args.resume else "w")

@@ -83,7 +83,7 @@ class Args:
 
     # Environment
     env_id: Annotated[str, tyro.conf.arg(aliases=("--env",))] = "MiniGrid-MultiRoom-N7-S4-v0"  # MiniGrid id
-    total_timesteps: int = 5_000_000  # frames of the run; F of Eq. 4.7 (the thesis's grids: 2e7 to 5e7)
+    total_timesteps: int = 5_000_000  # frames of the run (the thesis's grids: 2e7 to 5e7)
     num_envs: int = 16  # the number of parallel environments
     num_steps: int = 128  # the number of steps per env in each rollout
     optimal_return: Optional[float] = None  # the optimal 100-episode mean return (default: OPTIMAL_RETURNS)
@@ -680,7 +680,7 @@ POSITIVE = ("num_envs", "num_steps", "num_minibatches", "update_epochs", "total_
 NOT_NEGATIVE = ("ent_coef", "vf_coef", "clip_coef", "max_grad_norm", "beta", "eval_episodes", "torch_threads")
 RUN_OPTIONS = ("total_timesteps", "resume", "run_name", "exp_name", "save_model", "checkpoint_interval",
                "progress_interval", "eval_episodes", "capture_video", "track", "wandb_project_name",
-               "wandb_entity", "torch_threads", "cuda")  # what a --resume may change
+               "wandb_entity", "torch_threads", "cuda", "torch_deterministic")  # what a --resume may change
 
 
 class ConfigError(Exception):
@@ -789,7 +789,6 @@ class Run:
             # the episodes in flight were not saved, so the first to end now are the short ones
             max_steps = gym.make(args.env_id).unwrapped.max_steps
             self.tracker.hold_until, self.tracker.clean = self.global_step + args.num_envs * max_steps, 0
-            self.say_optimal()  # once more, if an earlier launch reached it
             random.setstate(ckpt["rng"]["python"])
             np.random.set_state(ckpt["rng"]["numpy"])
             torch.set_rng_state(ckpt["rng"]["torch"])
@@ -810,6 +809,7 @@ class Run:
         self.stop, self.last_progress = False, 0.0
         self.old_handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         self.start_step, self.start_time = self.global_step, time.time()
+        self.say_optimal()  # again if an earlier launch reached it; after the handlers: run_grid stops on it
 
     def _on_signal(self, signum, frame):
         if self.stop:  # a second Ctrl-C stops at once
@@ -980,9 +980,10 @@ def keep_rows_until(path, global_step):
     with open(path) as f:
         for line in f:
             try:
-                if json.loads(line)["global_step"] > global_step:
-                    break
-            except ValueError:  # a half-written line
+                step = json.loads(line)["global_step"]
+            except (ValueError, TypeError, KeyError):  # a half-written line
+                break
+            if step > global_step:
                 break
             kept.append(line if line.endswith("\n") else line + "\n")
     with open(path, "w") as f:

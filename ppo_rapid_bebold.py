@@ -12,9 +12,9 @@ RAPID as in D. Zha et al. (2021). The on-policy part is ppo_bebold.py's.
     L_BC = - E_{(o, a) ~ buffer} [log pi(a | o)]                                         (Eq. 2.26)
 
 Every finished episode is ranked into a buffer of the best --buffer-size transitions (o_t, a_t) by
-its score; an off-policy update is --bc-updates-per-episode BC steps, one per finished episode once
-the buffer holds a BC batch (RAPID), or b per a PPO updates (--bc-schedule ratio --bc-ratio a:b,
-Figs. 5.7, 5.9); xi, off-policy updates per PPO update, is logged (Table 5.1).
+its score; an off-policy update is --bc-updates-per-episode BC steps, one per finished episode
+(RAPID) or b per a PPO updates (--bc-schedule ratio --bc-ratio a:b, Figs. 5.7, 5.9), once the buffer
+holds a BC batch; xi, off-policy updates per PPO update, is logged (Table 5.1).
 
 Where it differs from the thesis and RAPID's code (the why in docs/rapid_bebold.md): the PPO of
 ppo_bebold.py (16 x 128 steps, 16 minibatches of 128, lr 3e-4, c1 0.25); the episodes of a rollout are
@@ -787,7 +787,7 @@ POSITIVE = ("num_envs", "num_steps", "num_minibatches", "update_epochs", "total_
 NOT_NEGATIVE = ("ent_coef", "vf_coef", "clip_coef", "max_grad_norm", "beta", "eval_episodes", "torch_threads")
 RUN_OPTIONS = ("total_timesteps", "resume", "run_name", "exp_name", "save_model", "checkpoint_interval",
                "progress_interval", "eval_episodes", "capture_video", "track", "wandb_project_name",
-               "wandb_entity", "torch_threads", "cuda")  # what a --resume may change
+               "wandb_entity", "torch_threads", "cuda", "torch_deterministic")  # what a --resume may change
 
 
 class ConfigError(Exception):
@@ -896,7 +896,6 @@ class Run:
             # the episodes in flight were not saved, so the first to end now are the short ones
             max_steps = gym.make(args.env_id).unwrapped.max_steps
             self.tracker.hold_until, self.tracker.clean = self.global_step + args.num_envs * max_steps, 0
-            self.say_optimal()  # once more, if an earlier launch reached it
             random.setstate(ckpt["rng"]["python"])
             np.random.set_state(ckpt["rng"]["numpy"])
             torch.set_rng_state(ckpt["rng"]["torch"])
@@ -917,6 +916,7 @@ class Run:
         self.stop, self.last_progress = False, 0.0
         self.old_handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         self.start_step, self.start_time = self.global_step, time.time()
+        self.say_optimal()  # again if an earlier launch reached it; after the handlers: run_grid stops on it
 
     def _on_signal(self, signum, frame):
         if self.stop:  # a second Ctrl-C stops at once
@@ -1087,9 +1087,10 @@ def keep_rows_until(path, global_step):
     with open(path) as f:
         for line in f:
             try:
-                if json.loads(line)["global_step"] > global_step:
-                    break
-            except ValueError:  # a half-written line
+                step = json.loads(line)["global_step"]
+            except (ValueError, TypeError, KeyError):  # a half-written line
+                break
+            if step > global_step:
                 break
             kept.append(line if line.endswith("\n") else line + "\n")
     with open(path, "w") as f:

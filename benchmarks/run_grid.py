@@ -107,7 +107,7 @@ def status(run_dir):
     if os.path.isfile(summary):
         with open(summary) as f:
             s = json.load(f)
-        if not s.get("interrupted"):  # its budget's last whole batch may end short of it
+        if s.get("interrupted") is False:  # its budget's last whole batch may end short of it
             return "done"
     return "resume" if os.path.isfile(os.path.join(run_dir, "checkpoint.pt")) else "new"
 

@@ -149,7 +149,7 @@ def test_rapid_same_seed_gives_identical_metrics(tmp_path, monkeypatch):
     assert a == b and a != c
 
 
-def test_rapid_resume_carries_the_buffer_on(tmp_path, monkeypatch):
+def test_rapid_resume_carries_the_buffer_on(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     first = SMALL[:-4] + ["--save-model", "--checkpoint-interval", "2", "--run-name", "r", "--bc-batch-size", "8",
                           "--progress-interval", "1000"]
@@ -168,7 +168,9 @@ def test_rapid_resume_carries_the_buffer_on(tmp_path, monkeypatch):
     assert after["totals"]["offpolicy"] >= ckpt["totals"]["offpolicy"] > 0
     assert run_main(pr, first + ["--total-timesteps", "768", "--resume", str(path), "--im", "counts"]) == 2
     # the buffer's scores were ranked with the checkpoint's w: a resume must not rank on with other w
+    capsys.readouterr()
     assert run_main(pr, first + ["--total-timesteps", "768", "--resume", str(path), "--w1", "0.5"]) == 2
+    assert "the checkpoint has w1=0.1" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("module", [pb, pr])

@@ -1,6 +1,8 @@
 """Checkpoints hold only tensors, numbers, strings, lists and dicts: they load with
 torch.load(weights_only=True), so a checkpoint passed around runs no code when loaded. One
 that holds anything else (an older script's pickled numpy arrays) is refused in one line."""
+import signal
+
 import numpy as np
 import pytest
 import torch
@@ -100,8 +102,8 @@ def test_a_resume_drops_the_rows_a_killed_run_logged_after_its_checkpoint(module
     assert isinstance(run_main(module, more), dict)
     for name in ("metrics", "timing"):
         rows = [json.loads(line) for line in (tmp_path / "runs" / "c" / f"{name}.jsonl").read_text().splitlines()]
-        steps = [r["global_step"] for r in rows]
-        assert steps == sorted(steps) and steps[-1] == 256 and not any("stale" in r for r in rows), steps
+        steps = [r["global_step"] for r in rows if "eval/episodic_return" not in r]
+        assert steps == [64, 128, 192, 256] and not any("stale" in r for r in rows), steps
 
 
 def test_a_resumed_hetero_run_does_not_warm_rnds_statistics_again(tmp_path, monkeypatch):
@@ -192,9 +194,14 @@ def test_a_resumed_run_that_had_reached_the_optimal_return_says_so_again(tmp_pat
         clean.append(self.tracker.clean)
 
     monkeypatch.setattr(pc.Run, "__init__", init)
+    # run_grid sends SIGTERM on that line: by then the run's handler must be there to stop it cleanly
+    handlers, real_say = [], pc.Run.say_optimal
+    monkeypatch.setattr(pc.Run, "say_optimal", lambda self: (handlers.append(signal.getsignal(signal.SIGTERM)),
+                                                             real_say(self)))
     capsys.readouterr()
     assert isinstance(run_main(pc, SMALL + ["--total-timesteps", "256", "--resume", str(path)]), dict)
     assert "optimal return 0.5 reached at step 96\n" in capsys.readouterr().out and clean == [0]
+    assert handlers and all(getattr(h, "__func__", None) is pc.Run._on_signal for h in handlers), handlers
 
 
 def same_state(a, b):

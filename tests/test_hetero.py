@@ -381,7 +381,8 @@ def test_checkpoint_resume_and_a_refused_resume(tmp_path, monkeypatch):
     assert ckpt["counts"][0].sum() == 64 and ckpt["counts"][1].sum() == 32
     # a run killed after its checkpoint had logged one more update; the resumed run redoes it
     metrics = tmp_path / "runs" / "r" / "metrics.jsonl"
-    metrics.write_text(metrics.read_text() + json.dumps({"global_step": 48, "update": 3, "stale": True}) + "\n")
+    metrics.write_text(metrics.read_text() + json.dumps({"global_step": 48, "update": 3, "stale": True}) + "\n"
+                       + '{"global_st')  # and a half-written line
     more = [a if a != "32" else "64" for a in TINY] + ["--map-dir", str(tmp_path / "maps"), "--resume", str(path),
                                                       "--save-model"]
     summary = run_main(ph, more)

@@ -61,6 +61,9 @@ def test_a_finished_run_whose_budget_is_not_a_whole_number_of_batches_is_done(tm
     assert run_grid.status(str(run)) == "done"
     (run / "summary.json").write_text(json.dumps({**summary, "interrupted": True}))
     assert run_grid.status(str(run)) == "resume"
+    del summary["interrupted"]  # as carry_runs reads it: a summary that does not say is not finished
+    (run / "summary.json").write_text(json.dumps(summary))
+    assert run_grid.status(str(run)) == "resume"
 
 
 def test_runner_resumes_an_interrupted_run(tmp_path, capsys):
