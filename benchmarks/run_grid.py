@@ -16,7 +16,9 @@ env id of `envs` (id -> frame budget) for every seed:
 Every run goes to runs/{grid}/{label}/{env id}__seed{S}/ (the scripts' own layout), with the
 script's stdout and stderr in stdout.log there. A run whose summary.json says it finished is
 skipped when the grid is launched again; an interrupted one resumes from its checkpoint
-(runs are started with --save-model). With --stop-at-optimal a run is stopped (SIGTERM, so it
+(runs are started with --save-model; a script refuses a resume under another budget where the
+run reads it, --anneal-lr or a parametric beta: relaunch those with the same --budget-scale and
+--max-timesteps). With --stop-at-optimal a run is stopped (SIGTERM, so it
 writes its summary) once the script prints that it reached the optimal return (frames to optimal
 by its own rule, under the run's --optimal-return): a frames-to-optimal table needs nothing after.
 
