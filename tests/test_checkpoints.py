@@ -157,6 +157,18 @@ def test_resume_restores_every_rng_before_training_goes_on(module, tmp_path, mon
     assert not torch.equal(saved["torch"], torch.get_rng_state())
 
 
+def record_after_run_init(module, monkeypatch, read):
+    """A list that gets read(run) once each Run is set up (after a resume's restore)."""
+    seen, real_init = [], module.Run.__init__
+
+    def init(self, *a, **k):
+        real_init(self, *a, **k)
+        seen.append(read(self))
+
+    monkeypatch.setattr(module.Run, "__init__", init)
+    return seen
+
+
 @pytest.mark.parametrize("module", [pc, pr], ids=lambda m: m.__name__)
 def test_a_resumed_run_records_no_optimal_crossing_for_one_episode_length(module, tmp_path, monkeypatch):
     """The episodes in flight at the checkpoint are lost, and right after a resume only short ones
@@ -164,14 +176,7 @@ def test_a_resumed_run_records_no_optimal_crossing_for_one_episode_length(module
     monkeypatch.chdir(tmp_path)
     path = checkpoint_of(module, tmp_path)
     step = module.load_checkpoint(path)["global_step"]
-    seen = []
-    real_init = module.Run.__init__
-
-    def init(self, *a, **k):
-        real_init(self, *a, **k)
-        seen.append(self.tracker.hold_until)
-
-    monkeypatch.setattr(module.Run, "__init__", init)
+    seen = record_after_run_init(module, monkeypatch, lambda run: run.tracker.hold_until)
     argv = SMALL + EXTRA[module]
     env_id = argv[argv.index("--env") + 1] if "--env" in argv else module.Args().env_id
     assert isinstance(run_main(module, argv + ["--total-timesteps", "256", "--resume", str(path)]), dict)
@@ -186,14 +191,7 @@ def test_a_resumed_run_that_had_reached_the_optimal_return_says_so_again(tmp_pat
     state = pc.load_checkpoint(path)
     state["tracker"].update(frames_to_optimal=96, optimal=0.5, clean=7)
     pc.save_checkpoint(str(path), state)
-    clean = []
-    real_init = pc.Run.__init__
-
-    def init(self, *a, **k):
-        real_init(self, *a, **k)
-        clean.append(self.tracker.clean)
-
-    monkeypatch.setattr(pc.Run, "__init__", init)
+    clean = record_after_run_init(pc, monkeypatch, lambda run: run.tracker.clean)
     # run_grid sends SIGTERM on that line: by then the run's handler must be there to stop it cleanly
     handlers, real_say = [], pc.Run.say_optimal
     monkeypatch.setattr(pc.Run, "say_optimal", lambda self: (handlers.append(signal.getsignal(signal.SIGTERM)),
