@@ -1,26 +1,21 @@
 #!/bin/bash
 # The MiniGrid reproduction runs of docs/results.md still to make, two at a time with one torch
 # thread each (Table 3.3's ViZDoom runs have their own runner, benchmarks/table33_runs.sh). Seed 1
-# of Table 4.3's MN7S4 column and seeds 1-3 of Table 4.5's RIDE lw rows are done
-# (docs/results.md). Resumable: launched again, finished runs are skipped and interrupted ones
-# resume from their checkpoints (from one machine to the next: benchmarks/carry_runs.py).
+# of Table 4.3's MN7S4 column is done (docs/results.md). Resumable: launched again, finished runs
+# are skipped and interrupted ones resume from their checkpoints (from one machine to the next:
+# benchmarks/carry_runs.py).
 # Usage: bash benchmarks/reproduction_queue.sh [WORKDIR]
 set -u
 cd "$(dirname "$0")/.."
 G="python benchmarks/run_grid.py"
 W="--workers 2 --workdir ${1:-.}"
 MN7S4=MiniGrid-MultiRoom-N7-S4-v0
-MN7S8=MiniGrid-MultiRoom-N7-S8-v0
-# Fig. 5.4 at T = 128 (seed 1; BeBold is done, RAPID+BeBold resumes from its checkpoint)
-$G benchmarks/grids/ch5_fig5_4.json --only BeBold RAPID+BeBold --envs $MN7S8 --seeds 1 --max-timesteps 3000000 $W
-# seeds 2 and 3 of Table 4.3's MN7S4 column (capped at 4M frames; RIDE_ep first, it is also Table
-# 4.5's default RIDE row) and of Table 4.5's RIDE rows (done)
-$G benchmarks/grids/ch4_scaling.json --only RIDE_ep --envs $MN7S4 --seeds 2 3 --max-timesteps 4000000 --stop-at-optimal $W
+# the RIDE --int-reward-norm study first (KS3R3, 7M; it decides a default), then seeds 2 and 3 of
+# Table 4.3's MN7S4 column (capped at 4M frames). Done: Fig. 5.4 at T = 128 (seed 1, both
+# curves), Table 4.5's RIDE rows and Table 4.3's RIDE_ep cells (seeds 1-3)
+$G benchmarks/grids/ride_int_reward_norm.json --only RIDE_ep_norm RIDE_ep_raw --stop-at-optimal $W
 $G benchmarks/grids/ch4_scaling.json --envs $MN7S4 --seeds 2 3 --max-timesteps 4000000 --stop-at-optimal $W
-$G benchmarks/grids/ch4_networks.json --only RIDE_lw_im RIDE_lw_tot --envs $MN7S4 --seeds 2 3 \
-    --max-timesteps 4000000 --stop-at-optimal $W
-# the RIDE --int-reward-norm study (KS3R3, 7M)
-$G benchmarks/grids/ride_int_reward_norm.json --stop-at-optimal $W
+$G benchmarks/grids/ride_int_reward_norm.json --only RIDE_ep_thesis --stop-at-optimal $W
 # the headline command's check (KS4R3, 10M): seeds 1 and 2 reached 0.9, the target; seed 3 (its
 # checkpoint was lost with a machine) starts again
 $G benchmarks/grids/repo_checks.json --only BeBold --envs MiniGrid-KeyCorridorS4R3-v0 --stop-at-optimal $W
