@@ -11,6 +11,10 @@ seeds reached that ("> 30 (29.96)", as Table 4.5 does), and "[1/3 reached]" says
 did reach the optimal return. "[2/3 seeds]" marks a cell with fewer finished runs than the
 grid has seeds, and "-" one with none. Next to each env column stands the thesis's published
 cell, where benchmarks/thesis_results.json has it.
+
+`--per-run` lists each run instead: its frames, frames to the optimal return and to 95%, its
+final 100-episode mean, and the lowest 100-episode mean it logged after first reaching the
+optimal return (whether a run that got there stayed there; a run stopped at optimal has none).
 """
 import argparse
 import csv
@@ -88,6 +92,47 @@ def build(grid_path, workdir=".", thesis_path=os.path.join(HERE, "thesis_results
     return grid, envs, rows
 
 
+def per_run(grid_path, workdir="."):
+    """One row per finished or interrupted run: (label, env, seed, numbers)."""
+    with open(grid_path) as f:
+        grid = json.load(f)
+    rows = []
+    for exp in grid["experiments"]:
+        for env_id in exp["envs"]:
+            for seed in exp["seeds"]:
+                run_dir = os.path.join(workdir, "runs", grid["name"], exp["label"], f"{env_id}__seed{seed}")
+                summary = read_summaries(workdir, grid["name"], exp["label"], env_id, [seed])
+                if not summary:
+                    continue
+                s, after = summary[0], []
+                if s.get("frames_to_optimal") is not None and os.path.isfile(os.path.join(run_dir, "metrics.jsonl")):
+                    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
+                        logged = [json.loads(line) for line in f]
+                    after = [r["charts/episodic_return"] for r in logged
+                             if "charts/episodic_return" in r and r["global_step"] >= s["frames_to_optimal"]]
+                rows.append((exp["label"], env_id, seed, {
+                    "frames_M": s["global_step"] / 1e6, "final_return": s.get("final_episodic_return"),
+                    "optimal_M": _millions(s.get("frames_to_optimal")),
+                    "optimal95_M": _millions(s.get("frames_to_95_optimal")),
+                    "lowest_after_optimal": min(after) if after else None}))
+    return rows
+
+
+def _millions(frames):
+    return None if frames is None else frames / 1e6
+
+
+def per_run_markdown(rows):
+    fmt = lambda x, spec: "-" if x is None else format(x, spec)  # noqa: E731
+    lines = ["| experiment | env | seed | frames (M) | to optimal (M) | to 95% (M) | final return "
+             "| lowest after optimal |", "|" + "---|" * 8]
+    for label, env_id, seed, n in rows:
+        lines.append(f"| {label} | {SHORT.get(env_id, env_id)} | {seed} | {n['frames_M']:.2f} | "
+                     f"{fmt(n['optimal_M'], '.2f')} | {fmt(n['optimal95_M'], '.2f')} | "
+                     f"{fmt(n['final_return'], '.3f')} | {fmt(n['lowest_after_optimal'], '.3f')} |")
+    return "\n".join(lines) + "\n"
+
+
 def markdown(grid, envs, rows):
     with_thesis = any(t for _, _, t in rows)
     head = ["experiment"]
@@ -128,10 +173,14 @@ def main(argv=None):
     p.add_argument("grid", help="grid file (JSON)")
     p.add_argument("--workdir", default=".", help="the folder that holds runs/")
     p.add_argument("--out", default=None, help="write {grid}.md and {grid}.csv into this folder")
+    p.add_argument("--per-run", action="store_true", help="one row per run, with its return after optimal")
     a = p.parse_args(argv)
     if not os.path.isfile(a.grid):
         print(f"tables.py: error: no grid file '{a.grid}'", file=sys.stderr)
         return 2
+    if a.per_run:
+        print(per_run_markdown(per_run(a.grid, a.workdir)), end="")
+        return 0
     grid, envs, rows = build(a.grid, a.workdir)
     md = markdown(grid, envs, rows)
     print(md, end="")

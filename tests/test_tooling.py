@@ -253,6 +253,25 @@ def test_table_cells_reached_only_95_and_never(tmp_path):
     assert csv_rows[1].startswith("reached,MiniGrid-MultiRoom-N7-S4-v0,0.60 (0.45),2,2,0.6,0.45,1.0,0.5000 0.7000")
 
 
+def test_per_run_table_gives_the_lowest_return_after_optimal(tmp_path, capsys):
+    env = "MiniGrid-KeyCorridorS3R3-v0"
+    grid = write_grid(tmp_path, [{"label": "raw", "script": "ppo_ride.py", "flags": [], "envs": {env: 1_000_000},
+                                  "seeds": [1, 2, 3]}], "hand")
+    logged = [(100, 0.2), (200, 0.91), (300, 0.5), (400, 0.8)]  # reached at 200, collapsed to 0.5
+    run = fake_run(tmp_path, "hand", "raw", env, 1, 200, 150)
+    (run / "metrics.jsonl").write_text("".join(json.dumps({"global_step": g, "charts/episodic_return": r}) + "\n"
+                                               for g, r in logged))
+    summary = json.loads((run / "summary.json").read_text())
+    (run / "summary.json").write_text(json.dumps({**summary, "final_episodic_return": 0.8}))
+    fake_run(tmp_path, "hand", "raw", env, 2, None, None)
+    rows = tables.per_run(grid, str(tmp_path))
+    assert [(seed, n["lowest_after_optimal"], n["optimal_M"]) for _, _, seed, n in rows] == [
+        (1, 0.5, 0.0002), (2, None, None)]
+    assert tables.main([grid, "--workdir", str(tmp_path), "--per-run"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[2] == "| raw | KS3R3 | 1 | 1.00 | 0.00 | 0.00 | 0.800 | 0.500 |" and out[3].endswith("| - | - |")
+
+
 def test_table_puts_the_thesis_numbers_beside(tmp_path, capsys):
     env = "MiniGrid-MultiRoom-N7-S4-v0"
     grid = write_grid(tmp_path, [{"label": "COUNTS_ep", "script": "ppo_counts.py", "flags": [], "envs": {env: 1e6},
