@@ -104,9 +104,9 @@ def per_run(grid_path, workdir="."):
                 summary = read_summaries(workdir, grid["name"], exp["label"], env_id, [seed])
                 if not summary:
                     continue
-                s, after = summary[0], []
-                if s.get("frames_to_optimal") is not None and os.path.isfile(os.path.join(run_dir, "metrics.jsonl")):
-                    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
+                s, after, metrics = summary[0], [], os.path.join(run_dir, "metrics.jsonl")
+                if s.get("frames_to_optimal") is not None and os.path.isfile(metrics):
+                    with open(metrics) as f:
                         logged = [json.loads(line) for line in f]
                     after = [r["charts/episodic_return"] for r in logged
                              if "charts/episodic_return" in r and r["global_step"] >= s["frames_to_optimal"]]
