@@ -15,10 +15,9 @@ The bonuses of a rollout are computed in one batch when it ends; after the PPO u
 dynamics take --im-epochs steps on the whole rollout with their own Adam. One value head.
 
 PPO defaults are ppo_counts.py's (the thesis's ch. 4 values but c1). Where this file differs from the
-thesis's code (the why in docs/ride.md): the bonus is normalised by Eq. 3.6 by default (for now; that
-code has none; --no-int-reward-norm); the embedding's input is scaled to [0, 1]. The thesis's ch. 4
-setting (the grids'): --no-int-reward-norm --im-thesis-nets --vf-coef 0.5 (with the adaptive beta
-also --adaptive-raw-bonus).
+thesis's code (the why in docs/ride.md): the embedding's input is scaled to [0, 1]. The bonus is raw,
+as there (Eq. 3.6's normalisation is --int-reward-norm). The thesis's ch. 4 setting (the grids'):
+--im-thesis-nets --vf-coef 0.5 (with the adaptive beta also --adaptive-raw-bonus).
 
 Usage:  python ppo_ride.py --env MiniGrid-KeyCorridorS3R3-v0
 Docs:   docs/ride.md. The appendix: checks, envs, beta schedules, running statistics, checkpoints, logging.
@@ -66,7 +65,7 @@ class Args:
     im_thesis_nets: bool = False  # IM nets as the thesis's code: raw codes in, orthogonal init (docs)
     forward_coef: float = 10.0  # weight of the forward model's L2 error in the embedding loss
     inverse_coef: float = 0.1  # weight of the inverse model's cross-entropy in the embedding loss
-    int_reward_norm: bool = True  # divide r_int by the running std of the intrinsic return (Eq. 3.6)
+    int_reward_norm: bool = False  # divide r_int by the running std of the intrinsic return (Eq. 3.6)
 
     # PPO
     learning_rate: float = 1e-4  # the learning rate of the optimizer

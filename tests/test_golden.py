@@ -46,6 +46,7 @@ GOLDEN = {
     "rnd_first_lightweight": ("ppo_rnd", SMALL + ["--episodic-scaling", "first", "--im-network", "lightweight",
                                                   "--beta-schedule", "ngu"]),
     "ride_defaults": ("ppo_ride", SMALL),
+    "ride_normalised": ("ppo_ride", SMALL + ["--int-reward-norm"]),  # the default until Dec 17 2026
     "ride_lightweight_raw": ("ppo_ride", SMALL + ["--im-network", "lightweight", "--no-int-reward-norm",
                                                   "--episodic-scaling", "first"]),
     "icm_defaults": ("ppo_icm", SMALL),
@@ -111,9 +112,10 @@ def test_metrics_match_the_recorded_run(name, tmp_path):
             assert got == recorded  # byte for byte
         return
     others = []
-    for cpu in recorded_sets():
-        with open(os.path.join(GOLDEN_DIR, cpu, f"{name}.jsonl")) as f:
-            others.append(f.read())
+    for cpu in recorded_sets():  # a file recorded since on one CPU only is in that CPU's set alone
+        if os.path.isfile(os.path.join(GOLDEN_DIR, cpu, f"{name}.jsonl")):
+            with open(os.path.join(GOLDEN_DIR, cpu, f"{name}.jsonl")) as f:
+                others.append(f.read())
     assert others, f"no recorded set for {name}"
     assert any(rounding_apart(got, recorded) for recorded in others), f"{name}: not the recorded numbers"
 

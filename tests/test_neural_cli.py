@@ -103,7 +103,8 @@ def test_rnd_resume_carries_the_module_and_its_statistics_on(tmp_path, monkeypat
 
 def test_ride_resume_carries_the_bonus_normaliser_and_refuses_a_switch(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    first = SMALL[:-4] + ["--save-model", "--checkpoint-interval", "2", "--run-name", "r", "--progress-interval", "1000"]
+    first = SMALL[:-4] + ["--save-model", "--checkpoint-interval", "2", "--run-name", "r", "--progress-interval", "1000",
+                          "--int-reward-norm"]
     run_main(pride, first + ["--total-timesteps", "256"])
     path = tmp_path / "runs" / "r" / "checkpoint.pt"
     before = pride.load_checkpoint(path)["return_norm"]["rms"]["count"]

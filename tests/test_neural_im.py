@@ -294,7 +294,7 @@ def test_thesis_im_networks_are_orthogonal(im_network):
 
 @pytest.mark.parametrize("module", [pride, picm])
 def test_ride_and_icm_can_normalise_the_bonus_by_the_intrinsic_return(module):
-    assert module.Args().int_reward_norm == (module is pride)  # on for RIDE (its docstring says why)
+    assert not module.Args().int_reward_norm  # off: the thesis's raw bonus (docs/ride.md)
     r = np.array([[1.0, 2.0], [3.0, 4.0]])
     norm = module.IntrinsicReturnNorm(2, gamma=0.5)
     # G runs forward per env: [1, 2], then [0.5 + 3, 1 + 4]; sigma is the std of all four
