@@ -10,11 +10,9 @@ cd "$(dirname "$0")/.."
 G="python benchmarks/run_grid.py"
 W="--workers 2 --workdir ${1:-.}"
 MN7S4=MiniGrid-MultiRoom-N7-S4-v0
-# the RIDE --int-reward-norm study first (KS3R3, 7M; it decides a default; the whole budget, not
-# stopped at optimal: the raw bonus's failure was a collapse after the peak), then seeds 2 and 3 of
-# Table 4.3's MN7S4 column (capped at 4M frames). Done: Fig. 5.4 at T = 128 (seed 1, both
-# curves), Table 4.5's RIDE rows and Table 4.3's RIDE_ep cells (seeds 1-3)
-$G benchmarks/grids/ride_int_reward_norm.json --only RIDE_ep_norm RIDE_ep_raw $W
+# seeds 2 and 3 of Table 4.3's MN7S4 column (capped at 4M frames). Done: the RIDE
+# --int-reward-norm study (3 seeds), Fig. 5.4 at T = 128 (seed 1, both curves), Table 4.5's RIDE
+# rows and Table 4.3's RIDE_ep cells (seeds 1-3)
 $G benchmarks/grids/ch4_scaling.json --envs $MN7S4 --seeds 2 3 --max-timesteps 4000000 --stop-at-optimal $W
 $G benchmarks/grids/ride_int_reward_norm.json --only RIDE_ep_thesis --stop-at-optimal $W
 # the headline command's check (KS4R3, 10M): seeds 1 and 2 reached 0.9, the target; seed 3 (its
