@@ -1,7 +1,8 @@
 #!/bin/bash
 # The MiniGrid reproduction runs of docs/results.md still to make, two at a time with one torch
-# thread each (Table 3.3's ViZDoom runs have their own runner, benchmarks/table33_runs.sh). Seed 1
-# of Table 4.3's MN7S4 column is done (docs/results.md). Resumable: launched again, finished runs
+# thread each (Table 3.3's ViZDoom runs have their own runner, benchmarks/table33_runs.sh). Done
+# (docs/results.md): Table 4.3's MN7S4 column (3 seeds), Table 4.5's RIDE rows, Fig. 5.4 at T = 128,
+# the RIDE --int-reward-norm study. Resumable: launched again, finished runs
 # are skipped and interrupted ones resume from their checkpoints (from one machine to the next:
 # benchmarks/carry_runs.py).
 # Usage: bash benchmarks/reproduction_queue.sh [WORKDIR]
@@ -9,11 +10,7 @@ set -u
 cd "$(dirname "$0")/.."
 G="python benchmarks/run_grid.py"
 W="--workers 2 --workdir ${1:-.}"
-MN7S4=MiniGrid-MultiRoom-N7-S4-v0
-# seeds 2 and 3 of Table 4.3's MN7S4 column (capped at 4M frames). Done: the RIDE
-# --int-reward-norm study (3 seeds), Fig. 5.4 at T = 128 (seed 1, both curves), Table 4.5's RIDE
-# rows and Table 4.3's RIDE_ep cells (seeds 1-3)
-$G benchmarks/grids/ch4_scaling.json --envs $MN7S4 --seeds 2 3 --max-timesteps 4000000 --stop-at-optimal $W
+# optional: RIDE on KS3R3 with the thesis code's IM networks and c1 = 0.5 too, beside the study's two
 $G benchmarks/grids/ride_int_reward_norm.json --only RIDE_ep_thesis --stop-at-optimal $W
 # the headline command's check (KS4R3, 10M): seeds 1 and 2 reached 0.9, the target; seed 3 (its
 # checkpoint was lost with a machine) starts again
