@@ -13,5 +13,5 @@ W="--workers 2 --workdir ${1:-.}"
 # optional: RIDE on KS3R3 with the thesis code's IM networks and c1 = 0.5 too, beside the study's two
 $G benchmarks/grids/ride_int_reward_norm.json --only RIDE_ep_thesis --stop-at-optimal $W
 # the headline command's check (KS4R3, 10M): seeds 1 and 2 reached 0.9, the target; seed 3 (its
-# checkpoint was lost with a machine) starts again
+# checkpoint was lost with a machine) started again and is carried at 3.79M
 $G benchmarks/grids/repo_checks.json --only BeBold --envs MiniGrid-KeyCorridorS4R3-v0 --stop-at-optimal $W
