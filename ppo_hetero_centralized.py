@@ -5,8 +5,8 @@ Two agents learn the same modified "My Way Home" map in their own games; the ski
 one more action: crouch + forward (Setups 1, 2: a low corridor) or USE (Setup 3: a door that
 opens from one side, on the thesis's extended map).
 
-    A = A_ext + beta * A_int, beta = 1/3, one GAE per stream (used as it is)           (Eq. 3.2)
-    --critic independent: V_ext(s), V_int(s) per agent (Setup 3: an LSTM(128) fed a_t, Table 3.1)
+    A = A_ext + beta * A_int, beta = 1/3, one GAE per stream, not normalised per batch  (Eq. 3.2)
+    --critic independent: V_ext(s), V_int(s) per agent (Setup 3: an LSTM(128), Table 3.1, fed a_t)
              centralized: one Q(s, a) over the union of actions, for both agents, and
                           V_x(s) = sum_{a in A_x} pi_x(a|s) Q(s, a)                       (Eq. 3.3)
                           L = mean (Q(s_t, a_t) - Q_hat_t)^2 on each agent's batch in turn (Eq. 3.4)
@@ -71,14 +71,15 @@ class Args:
     curiosity: Optional[Literal["none", "independent", "centralized"]] = None  # none, one per agent, shared
     curiosity_input: Optional[Literal["state", "state-action"]] = None  # key: cell after, or (cell before, a)
     tree_filter: Optional[bool] = None  # skilled steps the non-skilled agent cannot reproduce skip its counts
-    curiosity_type: Optional[Literal["counts", "rnd"]] = None  # default rnd (Setups 1, 2, state), counts
+    # default: rnd in Setups 1, 2 (Sec. 3.4.1) unless the key has the action or the tree filter is on; counts
+    curiosity_type: Optional[Literal["counts", "rnd"]] = None
     curiosity_off_after_episodes: Optional[int] = None  # beta = 0 for an agent after its this many episodes
     beta: float = 1.0 / 3.0  # weight of the intrinsic advantage (Eq. 3.2)
     rnd_features: int = 512  # RND output size
     obs_norm_init_steps: int = 50  # random steps per env that initialise the RND input statistics
 
     # PPO
-    total_episodes: int = 6000  # stop when both agents have this many episodes (one: an agent's N games)
+    total_episodes: int = 6000  # stop when both agents have this many episodes (an episode: N games)
     total_timesteps: Optional[int] = None  # or when both agents have taken this many steps (each)
     num_steps: int = 50  # rollout length per env
     learning_rate: float = 1e-4  # Adam learning rate of actors, critics and RND predictors
@@ -123,8 +124,9 @@ class Args:
 ACTIONS = [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 0]]  # forward, right, left, no-op
 SPECIAL = {1: [1, 0, 0, 1], 2: [1, 0, 0, 1], 3: [0, 0, 0, 1]}
 N_UNION = 5
-# Count curiosity's states: the cell of the map an agent is in
-MAP_X0, MAP_Y0, CELL = 160.0, -976.0, 32.0  # x 160..1120, y -976..128 (Setup 3's extended map): 30 x 35 cells
+# Count curiosity's states: the cell of the map an agent is in. The thesis's 30 x 26 bins (Sec. 3.4.2)
+# cover the stock map; Setup 3's extended map adds 9 rows to the south: x 160..1120, y -976..128.
+MAP_X0, MAP_Y0, CELL = 160.0, -976.0, 32.0
 GRID = (30, 35)
 
 
@@ -183,7 +185,8 @@ class Critic(nn.Module):
     over the union of actions, (B, 5) each. recurrent (uvfa; independent in Setup 3, as the
     thesis's code): fed a_t, the action chosen at s_t (one-hot, and the agent id for uvfa), into an
     LSTM(128); it takes sequences (T, N, ...) with the LSTM state of their first step, and gives
-    (T, N, 1) or (T, N, 5)."""
+    (T, N, 1) or (T, N, 5). Fed a_t, the baseline V(s_t) depends on the action whose advantage it
+    measures (an independent one is Q(s_t, a_t)): the thesis's design, kept (docs/hetero_centralized.md)."""
 
     def __init__(self, kind, bf16=False, recurrent=None):
         super().__init__()
@@ -255,7 +258,7 @@ class CountCuriosity:
         self.views = [np.zeros(GRID + (N_UNION,), np.int64) for _ in AGENTS]
         self.pending = [[] for _ in range(num_envs)]  # skilled env i's held-back keys
 
-    def step(self, agent, env, key, special=False, done=False):
+    def step(self, agent, env, key, irreproducible=False, done=False):
         """Count one step of `agent` in its env `env` and return its bonus 1/sqrt(N)."""
         self.views[agent][key] += 1
         bonus = 1.0 / math.sqrt(self.views[agent][key])
@@ -263,7 +266,7 @@ class CountCuriosity:
             other = 1 - agent
             if self.tree_filter and agent == 0:
                 self.pending[env].append(key)
-                if special:  # from the episode start up to here: not reproducible
+                if irreproducible:  # from the episode start up to here: not reproducible
                     self.pending[env].clear()
                 if done:
                     for k in self.pending[env]:
@@ -455,6 +458,7 @@ def ppo_update(actor, actor_opt, critic, critic_opt, b, args, agent_id):
             pred_ext, pred_int = e[:, 0], i[:, 0]
         else:
             pred_ext, pred_int = e.gather(1, act[:, None])[:, 0], i.gather(1, act[:, None])[:, 0]
+        # Eq. 3.4 on each head, the two averaged
         value_loss = 0.5 * (((pred_ext - ret_ext) ** 2).mean() + ((pred_int - ret_int) ** 2).mean())
         critic_opt.zero_grad()
         value_loss.backward()
@@ -517,6 +521,7 @@ def train(args):  # args arrive resolved (resolve_args): the preset and the setu
             for _ in range(args.obs_norm_init_steps):
                 o, _, term, trunc, info = envs[k].step(envs[k].action_space.sample())
                 rnd.observe(k, o[:, -1:])
+            # + 1: training starts on other games than random play did
             obs[k], info = envs[k].reset(seed=[args.seed + 10000 * (k * N + i) + 1 for i in range(N)])
             pos[k] = np.stack([info["x"], info["y"]], axis=1)
     lstm_state = [critics[k].initial_state(N) if critics[k].recurrent else None for k in range(2)]
@@ -560,14 +565,14 @@ def train(args):  # args arrive resolved (resolve_args): the preset and the setu
                 done = term | trunc
                 for i in range(N):  # env_info: this step's info (final_info where the game ended)
                     x, y = float(env_info(infos, "x", i)), float(env_info(infos, "y", i))
-                    special = bool(env_info(infos, "special", i))  # a step the non-skilled agent cannot make
+                    irreproducible = bool(env_info(infos, "irreproducible", i))  # non-skilled: impossible
                     ep_shortcut[k][i] |= bool(env_info(infos, "shortcut", i))
                     before, after = cell_of(*pos[k][i]), cell_of(x, y)
                     maps.visits[k][after] += 1
                     b["cells"][t, i] = after
                     if counts is not None:
                         key = count_key(before, int(action[i]), after, args.curiosity_input == "state-action")
-                        b["r_int"][t, i] = counts.step(k, i, key, special=special and k == 0,
+                        b["r_int"][t, i] = counts.step(k, i, key, irreproducible=irreproducible and k == 0,
                                                        done=bool(done[i]))
                     ep_len[k][i] += 1
                     if done[i]:
@@ -615,7 +620,7 @@ def train(args):  # args arrive resolved (resolve_args): the preset and the setu
             logs[f"{AGENTS[k]}/intrinsic_reward_raw"] = float(raw.mean())
             logs[f"{AGENTS[k]}/intrinsic_reward"] = float(b["r_int"].mean())
             logs[f"{AGENTS[k]}/beta"] = beta
-        if update % args.map_interval == 0 or update == 1:  # Fig. 3.1b's map: two more network passes
+        if update % args.map_interval == 0 or update == 1:  # Fig. 3.1b's map: both networks on both buffers
             maps.add_value_differences(actors, critics, buf)
 
         # PPO: each actor on its own data; the critic on each agent's batch in turn ----------------
@@ -703,7 +708,7 @@ class IntrinsicReturnNorm:
 GOAL_XY = {1: (1040.0, -352.0), 2: (1040.0, -352.0), 3: (1040.0, -466.0)}  # the armour
 
 
-def special_box(setup):
+def shortcut_box(setup):
     return next(box[:4] for box in CORRIDORS[setup] if box[4] != "open")
 
 
@@ -712,7 +717,7 @@ def in_shortcut(x, y, setup):
     of the corridor around it; Setup 3 the door's block itself, which a player can enter only once
     it is lowered (with a margin, touching the closed door or the right room's west wall, on the
     long route, would count)."""
-    return in_box(x, y, special_box(setup), margin=16.0 if setup != 3 else 0.0)
+    return in_box(x, y, shortcut_box(setup), margin=16.0 if setup != 3 else 0.0)
 
 
 def in_box(x, y, box, margin=0.0):
@@ -741,7 +746,7 @@ def resize_matrices(size):
 
 class MyWayHome(gym.Env):
     """One agent in one game. info: x, y (after the step), shortcut (in_shortcut),
-    special (this step cannot be reproduced by the non-skilled agent: Setups 1, 2 inside the low
+    irreproducible (this step cannot be reproduced by the non-skilled agent: Setups 1, 2 inside the low
     section; Setup 3 the door started to open)."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 35 / 4}
@@ -791,7 +796,7 @@ class MyWayHome(gym.Env):
             self.game.set_seed(int(seed) % (2 ** 31))
         self.game.new_episode()
         frame, x, y, _ = self._read()
-        return frame, {"x": x, "y": y, "shortcut": False, "special": False}
+        return frame, {"x": x, "y": y, "shortcut": False, "irreproducible": False}
 
     def step(self, action):
         _, _, _, door_before = self.last
@@ -802,8 +807,8 @@ class MyWayHome(gym.Env):
         else:
             frame, x, y, door = self._read()
         shortcut = in_shortcut(x, y, self.setup)
-        special = shortcut if self.setup != 3 else (door > door_before and door_before <= 0.0)
-        info = {"x": x, "y": y, "shortcut": shortcut, "special": bool(special)}
+        irreproducible = shortcut if self.setup != 3 else (door > door_before and door_before <= 0.0)
+        info = {"x": x, "y": y, "shortcut": shortcut, "irreproducible": bool(irreproducible)}
         return frame, float(reward), terminated, False, info
 
     def render(self):

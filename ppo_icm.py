@@ -423,7 +423,7 @@ def train(args):
     values_buf = np.zeros((T, N), dtype=np.float32)
     r_ext_buf = np.zeros((T, N), dtype=np.float32)
     next_obs_buf = np.zeros((T, N) + obs_shape, dtype=np.uint8)  # the real s' (final obs at episode ends)
-    scale_buf = np.zeros((T, N), dtype=np.float32)  # the episodic factor of each bonus
+    ep_factor_buf = np.zeros((T, N), dtype=np.float32)  # each bonus's episodic factor (--episodic-scaling)
     dones_buf = np.zeros((T, N), dtype=np.float32)
     trunc_value_buf = np.zeros((T, N), dtype=np.float32)  # V(real last obs) of truncated steps
 
@@ -453,7 +453,7 @@ def train(args):
             r_ext_buf[step] = reward
             dones_buf[step] = done
             # The episodic factor of the real s' (the last observation where an episode ended)
-            scale_buf[step] = episodic(state_keys(args, real_next_obs, final_infos, infos), done)
+            ep_factor_buf[step] = episodic(state_keys(args, real_next_obs, final_infos, infos), done)
 
             trunc_only = np.logical_and(truncated, np.logical_not(terminated))
             if trunc_only.any():
@@ -470,7 +470,7 @@ def train(args):
         # ICM: ||f(phi(s), a) - phi(s')|| of the rollout, by the dynamics as they are before their update
         with torch.inference_mode():
             r_raw = icm_bonus(dynamics, obs_t, next_obs_t, actions_t).cpu().numpy().reshape(T, N)
-        r_int_buf = r_raw * scale_buf
+        r_int_buf = r_raw * ep_factor_buf
         if args.int_reward_norm:
             r_int_buf = return_norm(r_int_buf)
         r_int_buf = r_int_buf.astype(np.float32)

@@ -1,7 +1,7 @@
 """PPO with RIDE (rewarding impact-driven exploration) on procedurally generated MiniGrid.
 
-Thesis: A. Andres, "Intrinsic motivation for sample efficiency in RL" (2023), ch. 4 (Secs. 2.3.1,
-4.1; Eqs. 4.3, 4.4); RIDE as in Raileanu & Rocktaschel (2020).
+Thesis: A. Andres, "Intrinsic motivation for sample efficiency in RL" (2023), Sec. 2.3.1 and ch. 4
+(Sec. 4.1; Eqs. 4.3, 4.4); RIDE as in Raileanu & Rocktaschel (2020).
 
     r_int_t = ||phi(s_{t+1}) - phi(s_t)||_2 / sqrt(N_ep(s_{t+1}))                  (Eqs. 4.3, 4.4)
     L_phi = 10 ||f(phi(s), a) - phi(s')||_2 + 0.1 CE(g(phi(s), phi(s')), a)   (--forward-coef, --inverse-coef)
@@ -14,10 +14,14 @@ the agent farming it by going back and forth (--episodic-scaling ep by default; 
 The bonuses of a rollout are computed in one batch when it ends; after the PPO update the
 dynamics take --im-epochs steps on the whole rollout with their own Adam. One value head.
 
-PPO defaults are ppo_counts.py's (the thesis's ch. 4 values but c1). Where this file differs from the
-thesis's code (the why in docs/ride.md): the embedding's input is scaled to [0, 1]. The bonus is raw,
-as there (Eq. 3.6's normalisation is --int-reward-norm). The thesis's ch. 4 setting (the grids'):
---im-thesis-nets --vf-coef 0.5 (with the adaptive beta also --adaptive-raw-bonus).
+PPO defaults are ppo_counts.py's. Where this file differs from the thesis and its code (the why in
+docs/ride.md):
+- c1 (Eq. 2.22) is 0.25, not 0.5 (``--vf-coef 0.5``), as in ppo_counts.py;
+- the embedding's input is scaled to [0, 1], with PyTorch's default init (``--im-thesis-nets``: raw
+  codes and orthogonal init, as that code);
+- r is not divided by (1 + beta) (``--divide-by-one-plus-beta`` does, as that code).
+The thesis's ch. 4 runs (benchmarks/grids/) pass --im-thesis-nets --vf-coef 0.5, and with the
+adaptive beta --adaptive-raw-bonus (Eq. 4.8's G before the episodic factor, as its 2023 runs).
 
 Usage:  python ppo_ride.py --env MiniGrid-KeyCorridorS3R3-v0
 Docs:   docs/ride.md. The appendix: checks, envs, beta schedules, running statistics, checkpoints, logging.
@@ -439,7 +443,7 @@ def train(args):
     values_buf = np.zeros((T, N), dtype=np.float32)
     r_ext_buf = np.zeros((T, N), dtype=np.float32)
     next_obs_buf = np.zeros((T, N) + obs_shape, dtype=np.uint8)  # the real s' (final obs at episode ends)
-    scale_buf = np.zeros((T, N), dtype=np.float32)  # the episodic factor of each bonus
+    ep_factor_buf = np.zeros((T, N), dtype=np.float32)  # each bonus's episodic factor (--episodic-scaling)
     dones_buf = np.zeros((T, N), dtype=np.float32)
     trunc_value_buf = np.zeros((T, N), dtype=np.float32)  # V(real last obs) of truncated steps
 
@@ -470,7 +474,7 @@ def train(args):
             r_ext_buf[step] = reward
             dones_buf[step] = done
             # The episodic factor of the real s' (the last observation where an episode ended)
-            scale_buf[step] = episodic(state_keys(args, real_next_obs, final_infos, infos), done)
+            ep_factor_buf[step] = episodic(state_keys(args, real_next_obs, final_infos, infos), done)
 
             trunc_only = np.logical_and(truncated, np.logical_not(terminated))
             if trunc_only.any():
@@ -489,7 +493,7 @@ def train(args):
         # RIDE: ||phi(s') - phi(s)|| of the rollout, by the dynamics as they are before their update
         with torch.inference_mode():
             r_raw = ride_bonus(dynamics, obs_t, next_obs_t, actions_t).cpu().numpy().reshape(T, N)
-        r_int_buf = r_raw * scale_buf
+        r_int_buf = r_raw * ep_factor_buf
         if args.int_reward_norm:
             r_int_buf = return_norm(r_int_buf)
         r_int_buf = r_int_buf.astype(np.float32)

@@ -7,7 +7,7 @@ observation carries the state id in obs[0, 0, 0] and the env's tag in obs[0, 0, 
 test can read back which state any observation is. Each env logs the actions it was given.
 
 ViZDoom: `ScriptedDoom` does the same for ppo_hetero_centralized (4 stacked 42x42 frames, the
-info keys x, y, shortcut and special of MyWayHome).
+info keys x, y, shortcut and irreproducible of MyWayHome).
 """
 import gymnasium as gym
 import numpy as np
@@ -143,10 +143,11 @@ def decode_frames(obs):
     return int(round(o[-1, 0, 1] * 100)), int(round(o[-1, 0, 0] * 100))
 
 
-def doom_episode(cells, end="terminal", special=(), shortcut=()):
+def doom_episode(cells, end="terminal", irreproducible=(), shortcut=()):
     """cells: the (x cell, y cell) of the reset state and after each step; the agent stands in the
-    middle of each 32-unit cell. special/shortcut: the steps (1-based) whose info says so."""
-    return {"cells": list(cells), "end": end, "special": set(special), "shortcut": set(shortcut)}
+    middle of each 32-unit cell. irreproducible/shortcut: the steps (1-based) whose info says so."""
+    return {"cells": list(cells), "end": end, "irreproducible": set(irreproducible),
+            "shortcut": set(shortcut)}
 
 
 class ScriptedDoom(Scripted):
@@ -159,7 +160,8 @@ class ScriptedDoom(Scripted):
         cx, cy = self.ep["cells"][self.t]
         x, y = 160.0 + 32 * cx + 16, -976.0 + 32 * cy + 16  # ph.cell_of's origin (MAP_X0, MAP_Y0)
         return frames(10 * self.n_episode % 50 + self.t, self.tag), {
-            "x": x, "y": y, "shortcut": self.t in self.ep["shortcut"], "special": self.t in self.ep["special"]}
+            "x": x, "y": y, "shortcut": self.t in self.ep["shortcut"],
+            "irreproducible": self.t in self.ep["irreproducible"]}
 
     def _reward(self, terminal):
         return 1.0 if terminal else 0.0  # the goal

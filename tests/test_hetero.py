@@ -25,13 +25,13 @@ def face(env, angle):
 
 def walk(env, action, steps):
     info = {}
-    specials = []
+    irreproducibles = []
     for _ in range(steps):
         _, reward, terminated, _, info = env.step(action)
-        specials.append(info["special"])
+        irreproducibles.append(info["irreproducible"])
         if terminated:
             break
-    return info, specials
+    return info, irreproducibles
 
 
 @pytest.fixture
@@ -85,34 +85,34 @@ def test_every_sidedef_is_used_once(setup, tmp_path):
     (3, (700, -176), 0, lambda x, y: x > 960),
 ])
 def test_the_corridor_blocks_the_non_skilled_and_lets_the_skilled_pass(game_at, setup, start, angle, passed):
-    x0 = ph.special_box(setup)[0]
+    x0 = ph.shortcut_box(setup)[0]
     env = game_at(setup, False, *start, angle)
-    info, specials = walk(env, FORWARD, 40)
-    assert info["x"] < x0 and not passed(info["x"], info["y"]) and not any(specials)
+    info, irreproducibles = walk(env, FORWARD, 40)
+    assert info["x"] < x0 and not passed(info["x"], info["y"]) and not any(irreproducibles)
     env = game_at(setup, True, *start, angle)
     if setup == 3:
         walk(env, FORWARD, 12)  # up to the door
-        _, specials = walk(env, USE_OR_CROUCH, 1)
-        assert specials == [True]  # the door started to open: not reproducible
+        _, irreproducibles = walk(env, USE_OR_CROUCH, 1)
+        assert irreproducibles == [True]  # the door started to open: not reproducible
         info, _ = walk(env, FORWARD, 40)
     else:
-        info, specials = walk(env, USE_OR_CROUCH, 60)
-        assert any(specials)  # inside the low section
+        info, irreproducibles = walk(env, USE_OR_CROUCH, 60)
+        assert any(irreproducibles)  # inside the low section
     assert passed(info["x"], info["y"]), info
 
 
 def test_the_door_stays_shut_when_only_pushed(game_at):
     env = game_at(3, True, 700, -176, 0)
     info, _ = walk(env, FORWARD, 40)
-    assert info["x"] < ph.special_box(3)[0]
+    assert info["x"] < ph.shortcut_box(3)[0]
 
 
 def test_the_door_opens_from_the_middle_right_room_only(game_at):
     env = game_at(3, True, 1000, -176, 180)  # in the right room, facing the block
     walk(env, FORWARD, 12)
-    _, specials = walk(env, USE_OR_CROUCH, 3)
+    _, irreproducibles = walk(env, USE_OR_CROUCH, 3)
     info, _ = walk(env, FORWARD, 40)
-    assert not any(specials) and info["x"] > ph.special_box(3)[1]  # USE did nothing: still in the right room
+    assert not any(irreproducibles) and info["x"] > ph.shortcut_box(3)[1]  # USE did nothing: still in the right room
 
 
 def test_the_goal_step_returns_a_blank_frame_as_the_thesis_code(game_at):
@@ -209,12 +209,12 @@ def test_counts_bonus_and_sharing():
     assert cen.step(1, 0, (1, 1, 0)) == pytest.approx(1 / 2 ** 0.5)
 
 
-def test_tree_filter_drops_the_skilled_steps_up_to_the_last_special_one():
+def test_tree_filter_drops_the_skilled_steps_up_to_the_last_irreproducible_one():
     c = ph.CountCuriosity("centralized", True, 1)
     a, b, s, d, e = (1, 1, 0), (2, 1, 0), (3, 1, 4), (4, 1, 0), (5, 1, 0)
     c.step(0, 0, a)
     c.step(0, 0, b)
-    c.step(0, 0, s, special=True)
+    c.step(0, 0, s, irreproducible=True)
     c.step(0, 0, d)
     assert c.views[1].sum() == 0  # held back until the episode ends
     c.step(0, 0, e, done=True)

@@ -71,9 +71,9 @@ class Run:
         self.keys = []
         real_step = ph.CountCuriosity.step
 
-        def step(counts, agent, env, key, special=False, done=False):
+        def step(counts, agent, env, key, irreproducible=False, done=False):
             self.keys.append((agent, env, tuple(int(k) for k in key), bool(done)))
-            return real_step(counts, agent, env, key, special, done)
+            return real_step(counts, agent, env, key, irreproducible, done)
 
         monkeypatch.setattr(ph.CountCuriosity, "step", step)
         self.sampled = []  # the actions recurrent critics were fed at s_T and at truncations, in order
