@@ -348,6 +348,33 @@ class RNDCuriosity:
         return losses
 
 
+# Eq. 3.6: every intrinsic reward over the running std of the intrinsic return -------------------
+class IntrinsicReturnNorm:
+    """Eq. 3.6: r_int / sigma(G_int), G_t = gamma * G_{t-1} + r_t run forward in time per env, across
+    episode ends (as RND's code); sigma is the running std of every G_t seen so far (RunningMeanStd,
+    in the appendix)."""
+
+    def __init__(self, num_envs, gamma):
+        self.gamma = gamma
+        self.G = np.zeros(num_envs, dtype=np.float64)
+        self.rms = RunningMeanStd()
+
+    def __call__(self, r_int):
+        G = np.empty(r_int.shape, dtype=np.float64)
+        for t in range(r_int.shape[0]):
+            self.G = self.gamma * self.G + r_int[t]
+            G[t] = self.G
+        self.rms.update(G.reshape(-1))
+        return r_int / np.sqrt(self.rms.var + 1e-8)
+
+    def state_dict(self):
+        return {"G": self.G, "rms": self.rms.state_dict()}
+
+    def load_state_dict(self, state):
+        self.G = state["G"]
+        self.rms.load_state_dict(state["rms"])
+
+
 # PPO -------------------------------------------------------------------------------------------
 def gae(rewards, values, next_values, terminals, ends, gamma, lam):
     """GAE over (T, N) arrays. values[t] = V(s_t); next_values[t] = V(s_{t+1}) of the same
@@ -653,7 +680,7 @@ def train(args):  # args arrive resolved (resolve_args): the preset and the setu
 
 
 # ===== Appendix (skip on first reading): running statistics, the game and its maps, checks, logging
-# Running statistics: RND's frame standardisation (Eq. 3.7) and Eq. 3.6 -----------------------
+# Running statistics: RND's frame standardisation (Eq. 3.7) and Eq. 3.6's sigma ----------------
 class RunningMeanStd:
     """Running mean and variance over batches (the parallel update of Chan et al.)."""
 
@@ -677,31 +704,6 @@ class RunningMeanStd:
 
     def load_state_dict(self, state):
         self.mean, self.var, self.count = state["mean"], state["var"], state["count"]
-
-
-class IntrinsicReturnNorm:
-    """Eq. 3.6: r_int / sigma(G_int), G_t = gamma * G_{t-1} + r_t run forward in time per env;
-    sigma is the running std of every G_t seen so far."""
-
-    def __init__(self, num_envs, gamma):
-        self.gamma = gamma
-        self.G = np.zeros(num_envs, dtype=np.float64)
-        self.rms = RunningMeanStd()
-
-    def __call__(self, r_int):
-        G = np.empty(r_int.shape, dtype=np.float64)
-        for t in range(r_int.shape[0]):
-            self.G = self.gamma * self.G + r_int[t]
-            G[t] = self.G
-        self.rms.update(G.reshape(-1))
-        return r_int / np.sqrt(self.rms.var + 1e-8)
-
-    def state_dict(self):
-        return {"G": self.G, "rms": self.rms.state_dict()}
-
-    def load_state_dict(self, state):
-        self.G = state["G"]
-        self.rms.load_state_dict(state["rms"])
 
 
 # Environment: one agent in one ViZDoom game -----------------------------------------------------
