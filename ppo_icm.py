@@ -1,8 +1,8 @@
 """PPO with ICM (the intrinsic curiosity module) on procedurally generated MiniGrid, under RIDE's
 conditions, as the thesis compares them (Table 4.3).
 
-Thesis: A. Andres, "Intrinsic motivation for sample efficiency in RL" (2023), ch. 4 (Secs. 2.3.1,
-4.1; Eq. 4.2); ICM as in Pathak et al. (2017), with ppo_ride.py's embedding (the thesis's, 32
+Thesis: A. Andres, "Intrinsic motivation for sample efficiency in RL" (2023), Sec. 2.3.1 and ch. 4
+(Sec. 4.1; Eq. 4.2); ICM as in Pathak et al. (2017), with ppo_ride.py's embedding (the thesis's, 32
 features) and RIDE's models and losses.
 
     r_int_t = ||f(phi(s_t), a_t) - phi(s_{t+1})||_2                                      (Eq. 4.2)
@@ -201,7 +201,7 @@ class Embedding(nn.Module):
     """The IM networks' state encoder (--im-network, thesis Table 4.5 "lw_im"): default, the conv
     embedding 3 x [Conv 3x3 s2 p1, 32 ch, ELU] -> 32 features; lightweight, MLP 147 -> 64 -> 64
     (ReLU). scale_input divides the codes by each channel's largest value (object 10, colour 5,
-    state 2) and the networks keep PyTorch's default init, so phi stays small (why: docs/ride.md).
+    state 2) and the networks keep PyTorch's default init, so phi stays small (docs/ride.md, docs/rnd.md).
     --im-thesis-nets passes scale_input=False and orthogonal=True (the thesis's code); RND's input
     standardisation (Eq. 3.7) passes scale_input=False too."""
 

@@ -212,7 +212,7 @@ class Embedding(nn.Module):
     """The IM networks' state encoder (--im-network, thesis Table 4.5 "lw_im"): default, the conv
     embedding 3 x [Conv 3x3 s2 p1, 32 ch, ELU] -> 32 features; lightweight, MLP 147 -> 64 -> 64
     (ReLU). scale_input divides the codes by each channel's largest value (object 10, colour 5,
-    state 2) and the networks keep PyTorch's default init, so phi stays small (why: docs/ride.md).
+    state 2) and the networks keep PyTorch's default init, so phi stays small (docs/ride.md, docs/rnd.md).
     --im-thesis-nets passes scale_input=False and orthogonal=True (the thesis's code); RND's input
     standardisation (Eq. 3.7) passes scale_input=False too."""
 

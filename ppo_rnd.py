@@ -1,7 +1,7 @@
 """PPO with Random Network Distillation (RND) intrinsic motivation on procedurally generated MiniGrid.
 
-Thesis: A. Andres, "Intrinsic motivation for sample efficiency in RL" (2023), ch. 4 (Secs. 2.3.1,
-4.1), with ch. 3's Eqs. 3.6 and 3.7 (Sec. 3.4.3); RND as in Burda et al. (2018).
+Thesis: A. Andres, "Intrinsic motivation for sample efficiency in RL" (2023), Sec. 2.3.1 and ch. 4
+(Sec. 4.1), with ch. 3's Eqs. 3.6 and 3.7 (Sec. 3.4.3); RND as in Burda et al. (2018).
 
     r_int_t = (1/D) sum_d (f_hat(x_{t+1})_d - f(x_{t+1})_d)^2  (D features)          RND
       x = clip((s - mu) / sigma, -5, 5)  (Eq. 3.7, --rnd-obs-norm; mu, sigma from random play,
@@ -15,11 +15,14 @@ trained to match it, so the error is large on unfamiliar states. The bonuses of 
 computed in one batch when it ends; after the PPO update the predictor takes --im-epochs steps on
 the whole rollout with its own Adam. One value head, one GAE (Eq. 2.18).
 
-PPO defaults are ppo_counts.py's (the thesis's ch. 4 values but c1). Where this file differs from the
-thesis's code (the why in docs/rnd.md): Eq. 3.7 and Eq. 3.6 are on by default (its ch. 4 runs use
-raw bonuses: --no-rnd-obs-norm --no-int-reward-norm); the bonus is the mean squared error over
-the D features, as that code (the thesis's text, RIDE and NovelD write an L2 norm). The thesis's
-ch. 4 setting (the grids'): --no-rnd-obs-norm --no-int-reward-norm --im-thesis-nets --vf-coef 0.5
+PPO defaults are ppo_counts.py's. Where this file differs from the thesis and its code (the why in
+docs/rnd.md):
+- c1 (Eq. 2.22) is 0.25, not 0.5 (``--vf-coef 0.5``), as in ppo_counts.py;
+- Eqs. 3.7 and 3.6 are on by default; its ch. 4 runs use raw bonuses;
+- the target and predictor keep PyTorch's default init (``--im-thesis-nets``: orthogonal, as that code).
+The bonus is the mean squared error over the D features, as that code (the thesis's text, RIDE
+and NovelD write an L2 norm). The thesis's ch. 4 runs (benchmarks/grids/) pass --no-rnd-obs-norm
+--no-int-reward-norm --im-thesis-nets --vf-coef 0.5.
 
 Usage:  python ppo_rnd.py --env MiniGrid-MultiRoom-N7-S4-v0 --episodic-scaling first
 Docs:   docs/rnd.md. The appendix: checks, envs, the beta schedules, running statistics, checkpoints, logging.
@@ -209,7 +212,7 @@ class Embedding(nn.Module):
     """The IM networks' state encoder (--im-network, thesis Table 4.5 "lw_im"): default, the conv
     embedding 3 x [Conv 3x3 s2 p1, 32 ch, ELU] -> 32 features; lightweight, MLP 147 -> 64 -> 64
     (ReLU). scale_input divides the codes by each channel's largest value (object 10, colour 5,
-    state 2) and the networks keep PyTorch's default init, so phi stays small (why: docs/ride.md).
+    state 2) and the networks keep PyTorch's default init, so phi stays small (docs/ride.md, docs/rnd.md).
     --im-thesis-nets passes scale_input=False and orthogonal=True (the thesis's code); RND's input
     standardisation (Eq. 3.7) passes scale_input=False too."""
 
@@ -448,12 +451,12 @@ def train(args):
             run.episodes_ended(final_infos[-1:] if ngu else final_infos, global_step)
 
         # Intrinsic reward of the whole rollout -------------------------------------------------
-        obs_t = torch.from_numpy(obs_buf.reshape((batch_size,) + obs_shape)).to(device).float()
         next_obs_t = torch.from_numpy(next_obs_buf.reshape((batch_size,) + obs_shape)).to(device).float()
-        actions_t = torch.from_numpy(actions_buf.reshape(-1)).to(device)
         # RND: the bonus of each real s' of the rollout, by the predictor as it is before its update
         with torch.inference_mode():
-            if args.rnd_obs_norm:  # the rollout is judged with statistics that include it (Eq. 3.7)
+            # Eq. 3.7's statistics take in the rollout first, so that its bonus and the predictor's
+            # update below see the same x' (CleanRL's ppo_rnd_envpool scores before it updates them)
+            if args.rnd_obs_norm:
                 rnd.obs_rms.update(next_obs_t.cpu().numpy())
             r_raw = rnd(next_obs_t).cpu().numpy().reshape(T, N)
         r_int_buf = r_raw * ep_factor_buf
@@ -476,8 +479,8 @@ def train(args):
 
         # PPO update ----------------------------------------------------------------------------
         b = {
-            "obs": obs_t,
-            "actions": actions_t,
+            "obs": torch.from_numpy(obs_buf.reshape((batch_size,) + obs_shape)).to(device).float(),
+            "actions": torch.from_numpy(actions_buf.reshape(-1)).to(device),
             "logprobs": torch.from_numpy(logprobs_buf.reshape(-1)).to(device),
             "advantages": torch.from_numpy(advantages.reshape(-1)).to(device),
             "returns": torch.from_numpy(returns.reshape(-1)).to(device),
@@ -486,7 +489,8 @@ def train(args):
         }
         stats = ppo_update(agent, optimizer, args, b, device)
         for _ in range(args.im_epochs):  # RND: the predictor learns the target on this rollout's s'
-            im_stats = {"losses/rnd_loss": im_step(rnd.predictor, rnd_optimizer, rnd(next_obs_t).mean(),
+            rnd_loss = rnd(next_obs_t).mean()  # the bonus is the predictor's error: its mean is the loss
+            im_stats = {"losses/rnd_loss": im_step(rnd.predictor, rnd_optimizer, rnd_loss,
                                                    args.im_max_grad_norm)}
 
         # Logging ------------------------------------------------------------------------------
