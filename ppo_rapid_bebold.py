@@ -17,10 +17,10 @@ its score; an off-policy update is --bc-updates-per-episode BC steps, one per fi
 holds a BC batch; xi, off-policy updates per PPO update, is logged (Table 5.1).
 
 Where it differs from the thesis and RAPID's code (the why in docs/rapid_bebold.md): the PPO of
-ppo_bebold.py (16 x 128 steps, 16 minibatches of 128, lr 3e-4, c1 0.25); the episodes of a rollout are
-ranked and cloned after its PPO update, not mid-rollout; BC has its own Adam (lr 1e-4, no clip, as
-the thesis's and RAPID's code; --anneal-lr leaves it). The thesis's ch. 5 PPO (Sec. 5.3.2): --num-envs 1
---num-steps 128 --num-minibatches 4 --learning-rate 1e-4 --activation tanh --vf-coef 0.5
+ppo_bebold.py (16 x 128 steps, 16 minibatches of 128, lr 3e-4, c1 0.25); the episodes of a rollout
+are ranked and cloned after its PPO update, not mid-rollout; BC has its own Adam (those codes step
+PPO's), with their lr 1e-4 and no clip (--anneal-lr leaves it). The thesis's ch. 5 PPO (Sec. 5.3.2):
+--num-envs 1 --num-steps 128 --num-minibatches 4 --learning-rate 1e-4 --activation tanh --vf-coef 0.5
 
 Usage:  python ppo_rapid_bebold.py --env MiniGrid-MultiRoom-N7-S8-v0
 Docs:   docs/rapid_bebold.md. The appendix: checks, the BC ratio schedule, envs, checkpoints, logging.
@@ -452,12 +452,12 @@ def train(args):
         if args.anneal_lr:
             optimizer.param_groups[0]["lr"] = (1.0 - (update - 1.0) / num_updates) * args.learning_rate
         trunc_value_buf[:] = 0.0
-        finished = 0  # episodes ended in this rollout (BC is scheduled per episode)
+        finished = 0  # episodes ended in this rollout (RAPID's schedule: BC steps per finished episode)
 
         # Rollout --------------------------------------------------------------------------------
         for step in range(T):
             global_step += N
-            obs_buf[step] = obs_t = next_obs  # a new array every step, so ep_obs may keep its rows
+            obs_buf[step] = obs_t = next_obs  # a new array (SyncVectorEnv copies): ep_obs may keep rows
             with torch.inference_mode():
                 logits, value = agent(torch.from_numpy(next_obs).to(device).float())
                 dist = torch.distributions.Categorical(logits=logits)
@@ -490,7 +490,7 @@ def train(args):
                 ep_obs[i].append(obs_t[i])
                 ep_actions[i].append(actions_buf[step, i])
             for i in np.flatnonzero(done):
-                buffer.add(ep_obs[i], ep_actions[i], ep_ext[i], ep_level[i])
+                buffer.add(ep_obs[i], ep_actions[i], ep_ext[i], ep_level[i])  # counts its N(o) now
                 finished += 1
                 ep_obs[i], ep_actions[i], ep_ext[i] = [], [], 0.0
                 ep_level[i] = infos["level"][i]  # the new episode's level (the reset's info)
@@ -516,7 +516,7 @@ def train(args):
         stats = ppo_update(agent, optimizer, args, b, device)
 
         # RAPID: rank the new episodes in, then behaviour cloning (off-policy) --------------------
-        buffer.rank()
+        buffer.rank()  # Eq. 5.1's S of every stored episode; the best --buffer-size transitions stay
         # off-policy updates now: one per finished episode, or b / a per PPO update (the rest carried)
         offpolicy = bc_schedule(finished) if len(buffer) >= args.bc_batch_size else 0
         bc = [bc_update(agent, bc_optimizer, buffer, args.bc_batch_size, args.bc_max_grad_norm, device)
