@@ -17,8 +17,10 @@ steps on the whole rollout with their own Adam. One value head, one GAE (Eq. 2.1
 --int-reward-norm divides by sigma(G_int) (Eq. 3.6); off, as the thesis's ch. 4 runs (no ICM run
 here measured it; RIDE's are in docs/ride.md).
 
-PPO defaults are ppo_counts.py's (the thesis's ch. 4 values but c1). The thesis's ch. 4 setting
-(the grids'): --im-thesis-nets --vf-coef 0.5
+PPO defaults are ppo_counts.py's. Where this file differs from the thesis and its code (the why in
+docs/icm.md, docs/ride.md): c1 (Eq. 2.22) is 0.25, not 0.5; the embedding's input is scaled to
+[0, 1], with PyTorch's default init; r is not divided by (1 + beta), as Eq. 2.25. The thesis's ch.
+4 runs (benchmarks/grids/) pass --im-thesis-nets --vf-coef 0.5.
 
 Usage:  python ppo_icm.py --env MiniGrid-MultiRoom-N7-S4-v0 --episodic-scaling first
 Docs:   docs/icm.md. The appendix: checks, envs, running statistics, checkpoints, signals, logging.
