@@ -17,7 +17,9 @@ PPO defaults: Sec. 5.3.2's 4 epochs, clip 0.2, c2 0.01 and MLPs 147-64-64; RAPID
 1e-5, value clipping, per-minibatch advantage normalisation and grad norm 0.5; 2048 frames per
 update, as Fig. 5.8 found best for BeBold, but as 16 envs x 128 steps (16 GAE horizons and 16
 levels at once, not one env's 2048). Where it differs from the thesis (why: docs/bebold.md): 16
-minibatches of 128 and lr 3e-4 (thesis 4 of 512, 1e-4), c1 0.25 (0.5), ReLU (its code: tanh).
+minibatches of 128 and lr 3e-4 (thesis 4, of 32 at T = 128 and 512 at T = 2048; 1e-4), c1 0.25
+(0.5), ReLU (its code: tanh); N is updated at every step (its code: once per rollout), and at an
+episode's end s_{t+1} is the real last observation (its code: the next episode's first).
 The thesis's T = 128 setup: --num-envs 1 --num-steps 128 --num-minibatches 4 --learning-rate 1e-4
 --ent-coef 0.01 --activation tanh --vf-coef 0.5 (T = 2048, Fig. 5.8: --num-steps 2048)
 
@@ -465,7 +467,8 @@ def env_seeds(seed, num_envs, offset=0):
 
 def state_keys(args, real_next_obs, final_infos, infos):
     """The count key of each env's real s': its 7x7x3 view, or with --count-key grid its full grid
-    state (from final_info where the episode ended, not the reset state's)."""
+    state (from final_info where the episode ended, not the reset state's). Given the reset
+    observations and no final infos, the keys of the states the new episodes start from."""
     if args.count_key == "grid":
         return [fi["state_key"] if fi is not None else infos["state_key"][i]
                 for i, fi in enumerate(final_infos)]

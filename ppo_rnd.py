@@ -585,7 +585,8 @@ def env_seeds(seed, num_envs, offset=0):
 
 def state_keys(args, real_next_obs, final_infos, infos):
     """The count key of each env's real s': its 7x7x3 view, or with --count-key grid its full grid
-    state (from final_info where the episode ended, not the reset state's)."""
+    state (from final_info where the episode ended, not the reset state's). Given the reset
+    observations and no final infos, the keys of the states the new episodes start from."""
     if args.count_key == "grid":
         return [fi["state_key"] if fi is not None else infos["state_key"][i]
                 for i, fi in enumerate(final_infos)]
