@@ -455,7 +455,9 @@ def eval_args(args):
 # [shared:env_details] -----------------------------------------------------------------------
 # Identical in every MiniGrid script of this repo: the env helpers train calls.
 def env_seeds(seed, num_envs, offset=0):
-    """Env i gets seed + 10000 * i (as the thesis's code); offset moves a resumed run to new levels."""
+    """Env i gets seed + 10000 * i (as the thesis's code); offset moves a resumed run to new levels
+    (train passes 7919 x the updates done: a prime, off the 10000 spacing). Evaluation adds
+    1,000,000 (and ppo_rnd's random play 2,000,000) to the seed: levels apart from training's."""
     return [seed + 10000 * i + offset for i in range(num_envs)]
 
 
