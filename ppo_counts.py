@@ -2,7 +2,7 @@
 
 Thesis: A. Andres, "Intrinsic motivation for sample efficiency in RL" (2023), ch. 4 (Secs. 4.1-4.3).
 
-    r_int_t = 1 / sqrt(N(s_{t+1}))                                   COUNTS (Sec. 4.1)
+    r_int_t = 1 / sqrt(N(s_{t+1}))                        COUNTS (Eq. 4.1, there N(s_t))
       ep:    r_int_t / sqrt(N_ep(s_{t+1}))                           episodic scaling (Eq. 4.4)
       first: r_int_t * 1[N_ep(s_{t+1}) == 1]               first visits (the indicator of Eq. 4.5)
     r_t = r_ext_t + beta_t * r_int_t                                 (Eq. 2.25)
@@ -14,7 +14,7 @@ Thesis: A. Andres, "Intrinsic motivation for sample efficiency in RL" (2023), ch
 
 N counts the 7x7x3 egocentric view (``--count-key grid``: the full grid state), N_ep the same
 within the episode (cleared when it ends); the reset observation is not counted. One value head
-learns the combined return with one GAE (Eq. 2.18); clipped PPO (Eq. 2.22).
+learns the combined return with one GAE (Eq. 2.18); clipped PPO (Eqs. 2.21, 2.22).
 
 PPO defaults are the thesis's ch. 4 values (Sec. 4.3.2; lr and grad norm from its code): 16 envs
 x 128 steps, 4 epochs, minibatch 256, lr 1e-4, gamma 0.99, lambda 0.95, clip 0.2, c2 0.0005, grad
@@ -67,7 +67,7 @@ class Args:
     adam_eps: float = 1e-8  # epsilon of Adam
     gamma: float = 0.99  # the discount factor gamma
     gae_lambda: float = 0.95  # the lambda of the generalized advantage estimation
-    num_minibatches: int = 8  # minibatches per epoch (must divide num_envs * num_steps; 8 of 256 frames)
+    num_minibatches: int = 8  # minibatches per epoch (must divide num_envs * num_steps): 8 x 256 frames
     update_epochs: int = 4  # the K epochs to update the policy
     norm_adv: bool = False  # normalise advantages per minibatch (off: the thesis's ch. 4 code; CleanRL: on)
     clip_coef: float = 0.2  # the surrogate clipping coefficient

@@ -71,7 +71,7 @@ class Args:
     adam_eps: float = 1e-8  # epsilon of Adam
     gamma: float = 0.99  # the discount factor gamma
     gae_lambda: float = 0.95  # the lambda of the generalized advantage estimation
-    num_minibatches: int = 8  # minibatches per epoch (must divide num_envs * num_steps; 8 of 256 frames)
+    num_minibatches: int = 8  # minibatches per epoch (must divide num_envs * num_steps): 8 x 256 frames
     update_epochs: int = 4  # the K epochs to update the policy
     norm_adv: bool = False  # normalise advantages per minibatch (off: the thesis's ch. 4 code; CleanRL: on)
     clip_coef: float = 0.2  # the surrogate clipping coefficient
