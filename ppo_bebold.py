@@ -463,7 +463,7 @@ def make_env(env_id, idx, args, run_dir):
 def env_seeds(seed, num_envs, offset=0):
     """Env i gets seed + 10000 * i (as the thesis's code); offset moves a resumed run to new levels
     (train passes 7919 x the updates done: a prime, off the 10000 spacing). Evaluation adds
-    1,000,000 (and ppo_rnd's random play 2,000,000) to the seed: levels apart from training's."""
+    1,000,000 to the seed, to draw its levels from seeds apart from training's."""
     return [seed + 10000 * i + offset for i in range(num_envs)]
 
 

@@ -592,7 +592,7 @@ def train(args):  # args arrive resolved (resolve_args): the preset and the setu
                 done = term | trunc
                 for i in range(N):  # env_info: this step's info (final_info where the game ended)
                     x, y = float(env_info(infos, "x", i)), float(env_info(infos, "y", i))
-                    irreproducible = bool(env_info(infos, "irreproducible", i))  # non-skilled: impossible
+                    irreproducible = bool(env_info(infos, "irreproducible", i))  # non-skilled cannot make it
                     ep_shortcut[k][i] |= bool(env_info(infos, "shortcut", i))
                     before, after = cell_of(*pos[k][i]), cell_of(x, y)
                     maps.visits[k][after] += 1

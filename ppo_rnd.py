@@ -534,7 +534,7 @@ def init_obs_stats(obs_rms, args, run_dir):
     """Eq. 3.7's statistics from --obs-norm-init-steps random steps per env, on envs of their own
     (frames not counted in the run's timesteps)."""
     envs = make_envs(eval_args(args), run_dir, capture_video=False)
-    envs.reset(seed=env_seeds(args.seed + 2_000_000, args.num_envs))
+    envs.reset(seed=env_seeds(args.seed + 2_000_000, args.num_envs))  # apart from training's and evaluation's
     rng = np.random.default_rng(args.seed)
     seen = []
     for _ in range(args.obs_norm_init_steps):
@@ -581,7 +581,7 @@ def eval_args(args):
 def env_seeds(seed, num_envs, offset=0):
     """Env i gets seed + 10000 * i (as the thesis's code); offset moves a resumed run to new levels
     (train passes 7919 x the updates done: a prime, off the 10000 spacing). Evaluation adds
-    1,000,000 (and ppo_rnd's random play 2,000,000) to the seed: levels apart from training's."""
+    1,000,000 to the seed, to draw its levels from seeds apart from training's."""
     return [seed + 10000 * i + offset for i in range(num_envs)]
 
 
