@@ -851,7 +851,7 @@ def env_info(infos, key, i):
 
 # Maps ----------------------------------------------------------------------------------------
 STOCK_WAD = os.path.join(os.path.dirname(vizdoom.__file__), "scenarios", "my_way_home.wad")
-MAP_VERSION = 2  # in the cached maps' names: a change to the maps must not reuse old files
+MAP_VERSION = 3  # in the cached maps' names: a change to the maps must not reuse old files
 STAND_CEILING, LOW_CEILING = 128, 40  # standing needs >= 56 units of headroom, crouched >= 28
 # spawn: (first map spot tid, number of spots) the map's ENTER script draws the start from
 SPAWNS = {"dense": (10, 17), "sparse": (10, 1), "very-sparse": (15, 1)}
@@ -874,7 +874,8 @@ SETUP3_MOVES = [(-544, -528, 384, 576), (-384, -368, 384, 544), (-416, -544, 992
 SETUP3_ROOMS = [[(576, 736, -752, -592, "open"), (624, 688, -816, -752, "open"),
                  (576, 736, -976, -816, "open")],
                 [(736, 800, -704, -640, "open"), (800, 864, -704, -560, "open")]]
-SETUP3_THINGS = {"22": (1040.0, -466.0, 180), "10": (656.0, -896.0, 90)}  # armour, spawn spot: x, y, angle
+# (tid, type) -> x, y, angle: the armour (2018) and spawn spot 10 (a map spot, 9001); spot 22 stays
+SETUP3_THINGS = {("22", "2018"): (1040.0, -466.0, 180), ("10", "9001"): (656.0, -896.0, 90)}
 
 
 def read_wad(path):
@@ -1047,8 +1048,8 @@ def extend_setup3(m):
     for boxes in SETUP3_ROOMS:
         add_corridor(m, boxes)
     for thing in m.blocks["thing"]:
-        if thing.get("id") in SETUP3_THINGS:
-            x, y, angle = SETUP3_THINGS[thing["id"]]
+        if (thing.get("id"), thing["type"]) in SETUP3_THINGS:
+            x, y, angle = SETUP3_THINGS[thing.get("id"), thing["type"]]
             thing.update({"x": f"{x:.3f}", "y": f"{y:.3f}", "angle": str(angle)})
 
 

@@ -495,7 +495,7 @@ def test_the_shortcut_is_shorter_for_the_skilled_agent_only(setup, tmp_path):
     m = ph.build_map(str(tmp_path / "m.wad"), setup, "very-sparse")
     goal = ph.GOAL_XY[setup]
     if setup == 3:  # the extended map: the far start; without the door the route is the non-skilled one
-        start = ph.SETUP3_THINGS["10"][:2]
+        start = ph.SETUP3_THINGS["10", "9001"][:2]
         normal = walking_distance(m, start, goal, skilled=False)
         assert normal > walking_distance(stock, (544.0, -672.0), ph.GOAL_XY[1], skilled=False) + 300  # farther
     else:
@@ -790,3 +790,16 @@ def test_value_difference_map_gives_another_agents_critic_a_blank_lstm_state():
                  for j in range(2)]
             expected = (v[0] - v[1]).numpy()
             assert maps.vdiff_sum[1 + 2 * k, 1 + 2 * k] == pytest.approx(expected[:, 0].sum(), abs=1e-5)
+
+
+def test_setup_3_moves_the_armour_and_spawn_spot_10_only(tmp_path):
+    # The stock map gives tid 22 to the armour and to one of the 17 map spots; moving every thing
+    # with tid 22 put that spot on the goal, so a dense Setup 3 game could start on the armour.
+    stock = ph.UdmfMap(dict(ph.read_wad(ph.STOCK_WAD))["TEXTMAP"].decode()).blocks["thing"]
+    things = ph.build_map(str(tmp_path / "m.wad"), 3, "dense").blocks["thing"]
+    assert len(things) == len(stock)
+    moved = sorted((t.get("id"), t["type"]) for t, s in zip(things, stock) if (t["x"], t["y"]) != (s["x"], s["y"]))
+    assert moved == [("10", "9001"), ("22", "2018")]
+    gx, gy = ph.GOAL_XY[3]
+    near_goal = [t["type"] for t in things if np.hypot(float(t["x"]) - gx, float(t["y"]) - gy) < 64]
+    assert near_goal == ["2018"]  # the armour alone
