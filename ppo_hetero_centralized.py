@@ -1059,7 +1059,7 @@ def build_map(path, setup, spawn, extra_spot=None):
     m = UdmfMap(lumps["TEXTMAP"].decode())
     if setup == 3:
         extend_setup3(m)
-    block = add_corridor(m, CORRIDORS[setup])[0]  # Setup 3: the door block, the last sector (MyWayHome reads it)
+    block = add_corridor(m, CORRIDORS[setup])[0]  # Setup 3: the door, the last sector (MyWayHome reads it)
     if setup == 3:  # Floor_LowerToNearest (22) on tag 1, speed 64, by USE from the middle-right room only
         for line in m.lines:
             back = m.sides[int(line["sideback"])]["sector"] if "sideback" in line else None
