@@ -596,7 +596,7 @@ def train(args):  # args arrive resolved (resolve_args): the preset and the setu
                     ep_shortcut[k][i] |= bool(env_info(infos, "shortcut", i))
                     before, after = cell_of(*pos[k][i]), cell_of(x, y)
                     maps.visits[k][after] += 1
-                    b["cells"][t, i] = after
+                    b["cells"][t, i] = before  # where V(s_t) and A_t go on Figs. 3.1b and 3.17
                     if counts is not None:
                         key = count_key(before, int(action[i]), after, args.curiosity_input == "state-action")
                         b["r_int"][t, i] = counts.step(k, i, key, irreproducible=irreproducible and k == 0,
@@ -1433,10 +1433,20 @@ def checkpoint_state(args, update, global_step, saved):
     lists = ("actors", "actor_optimizers", "critics", "critic_optimizers", "int_norm", "trackers")
     return {"args": vars(args), "update": update, "global_step": global_step,
             **{name: [x.state_dict() for x in saved[name]] for name in lists},
-            "counts": counts.views if counts is not None else None,
+            "counts": settled_views(counts) if counts is not None else None,
             "rnd": rnd.state_dict() if rnd is not None else None, "maps": saved["maps"].state_dict(),
             "rng": {"python": random.getstate(), "numpy": np.random.get_state(),
                     "torch": torch.get_rng_state()}}
+
+
+def settled_views(counts):
+    """The count views as if the games in flight ended now (a resume restarts them): the tree
+    filter's held-back skilled keys counted in the non-skilled view, as at a game's end."""
+    views = [v.copy() for v in counts.views]
+    for pending in counts.pending:
+        for key in pending:
+            views[1][key] += 1
+    return views
 
 
 def restore(ckpt, saved):

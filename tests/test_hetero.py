@@ -1,6 +1,7 @@
 """ppo_hetero_centralized.py: the modified maps in the real game, the critic and curiosity
 formulas on hand-made values, presets, bad input and smoke runs of every mode."""
 import json
+import types
 
 import numpy as np
 import pytest
@@ -373,12 +374,13 @@ def test_checkpoint_resume_and_a_refused_resume(tmp_path, monkeypatch):
     run_main(ph, first)
     path = tmp_path / "runs" / "r" / "checkpoint.pt"
     ckpt = ph.load_checkpoint(path)
-    # the skilled view counts both agents' steps; the non-skilled one its own (the skilled
-    # agent's are held back by the tree filter until its episodes end)
+    # the skilled view counts both agents' steps; the non-skilled one its own and the skilled
+    # agent's that the tree filter held back: a resume restarts the games in flight, so the
+    # checkpoint counts them as those games' end would
     assert ckpt["update"] == 2 and ckpt["global_step"] == 32
     assert json.loads((tmp_path / "runs" / "r" / "config.json").read_text())["num_envs_per_agent"] == 2
     assert {o["param_groups"][0]["eps"] for o in ckpt["actor_optimizers"] + ckpt["critic_optimizers"]} == {1e-8}
-    assert ckpt["counts"][0].sum() == 64 and ckpt["counts"][1].sum() == 32
+    assert ckpt["counts"][0].sum() == 64 and ckpt["counts"][1].sum() == 64
     # a run killed after its checkpoint had logged one more update; the resumed run redoes it
     metrics = tmp_path / "runs" / "r" / "metrics.jsonl"
     metrics.write_text(metrics.read_text() + json.dumps({"global_step": 48, "update": 3, "stale": True}) + "\n"
@@ -803,3 +805,19 @@ def test_setup_3_moves_the_armour_and_spawn_spot_10_only(tmp_path):
     gx, gy = ph.GOAL_XY[3]
     near_goal = [t["type"] for t in things if np.hypot(float(t["x"]) - gx, float(t["y"]) - gy) < 64]
     assert near_goal == ["2018"]  # the armour alone
+
+
+def test_a_checkpoint_hands_the_tree_filters_held_back_steps_to_the_non_skilled_view():
+    # A resume restarts the games in flight, so a checkpoint counts their held-back skilled steps
+    # in the non-skilled view, as the end of those games would; the running counts stay as they are.
+    c = ph.CountCuriosity("centralized", True, 1)
+    keys = [(1, 1, 0), (2, 1, 0), (2, 2, 0)]
+    for key in keys:
+        c.step(0, 0, key)
+    args = types.SimpleNamespace(seed=1)
+    saved = {name: [] for name in ("actors", "actor_optimizers", "critics", "critic_optimizers", "int_norm",
+                                   "trackers")}
+    saved.update(counts=c, rnd=None, maps=ph.FigureMaps())
+    views = ph.checkpoint_state(args, 1, 3, saved)["counts"]
+    assert all(views[1][key] == 1 for key in keys) and all(views[0][key] == 1 for key in keys)
+    assert all(c.views[1][key] == 0 for key in keys) and len(c.pending[0]) == 3

@@ -248,3 +248,18 @@ def test_rnd_curiosity_sees_the_newest_frame_of_the_real_next_state(monkeypatch,
             for name in ("observe", "bonus"):  # the statistics (Eq. 3.7) and the bonus
                 assert seen[name][2 * u + k] == (k, s2), name
             assert seen["update"][u][k] == s2  # the predictor's update
+
+
+def test_the_figure_maps_put_each_value_and_advantage_on_the_cell_of_s_t(monkeypatch, tmp_path):
+    seen = []  # the cells add_advantages gets; add_value_differences reads the same buffer field
+    real = ph.FigureMaps.add_advantages
+
+    def spy(maps, k, cells, a_ext, a_int):
+        seen.append((k, cells.copy()))
+        return real(maps, k, cells, a_ext, a_int)
+
+    monkeypatch.setattr(ph.FigureMaps, "add_advantages", spy)
+    run = Run(monkeypatch, tmp_path, config="CC_CC_sh")
+    assert [k for k, _ in seen] == [0, 1] * U
+    for n, (k, cells) in enumerate(seen):
+        assert (cells == run.field(2, n // 2)).all()  # field 2: the cell before the step, s_t's
