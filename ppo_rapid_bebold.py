@@ -562,6 +562,9 @@ def check_args(args):
     for name in ("buffer_size", "bc_batch_size", "bc_updates_per_episode"):
         if getattr(args, name) <= 0:
             raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    if args.bc_batch_size > args.buffer_size:  # the buffer would never hold a batch: BC would never run
+        raise ConfigError(f"--bc-batch-size {args.bc_batch_size} is larger than --buffer-size "
+                          f"{args.buffer_size}")
     parse_ratio(args.bc_ratio)
 
 
@@ -593,7 +596,7 @@ class BCSchedule:
 def parse_ratio(text):
     """'4:1' -> (4, 1): on-policy:off-policy updates."""
     parts = text.split(":")
-    if len(parts) != 2 or not all(p.strip().isdigit() and int(p) > 0 for p in parts):
+    if len(parts) != 2 or not all(p.strip().isascii() and p.strip().isdigit() and int(p) > 0 for p in parts):
         raise ConfigError(f"--bc-ratio must look like 4:1 (positive on-policy:off-policy integers), "
                           f"got '{text}'")
     return int(parts[0]), int(parts[1])

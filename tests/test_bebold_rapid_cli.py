@@ -24,6 +24,8 @@ SMALL = ["--env", "MiniGrid-Empty-5x5-v0", "--num-envs", "4", "--num-steps", "32
     (pr, ["--w1", "-0.1"], "--w1 must not be negative"),
     (pr, ["--buffer-size", "0"], "--buffer-size must be positive"),
     (pr, ["--bc-updates-per-episode", "0"], "--bc-updates-per-episode must be positive"),
+    (pr, ["--buffer-size", "100", "--bc-batch-size", "256"], "--bc-batch-size 256 is larger than --buffer-size"),
+    (pr, ["--bc-ratio", "4:²"], "--bc-ratio must look like 4:1"),
 ])
 def test_bad_input_is_one_line_before_any_work(module, argv, message, capsys, monkeypatch):
     assert_one_line_error(module, argv, message, capsys, monkeypatch)
