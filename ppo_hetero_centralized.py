@@ -1149,6 +1149,9 @@ def resolve_args(args):
         if not os.path.isfile(args.resume):
             raise ConfigError(f"--resume: no checkpoint at {args.resume}")
         saved = load_checkpoint(args.resume)["args"]
+        if set(saved) != set(vars(args)):
+            raise ConfigError(f"--resume: {args.resume} holds other options than this script's (written by "
+                              "another script, or another version of this one?)")
         for name in saved:  # the restored optimizers and trackers hold the old setup: it must match
             if name not in RUN_OPTIONS and getattr(args, name, saved[name]) != saved[name]:
                 raise ConfigError(f"--resume: the checkpoint has --{name.replace('_', '-')} {saved[name]}, "
@@ -1494,11 +1497,17 @@ def save_checkpoint(run_dir, state):
 
 
 def load_checkpoint(path):
-    try:
-        return _from_safe(torch.load(path, weights_only=True))
+    with open(path, "rb") as f:
+        if f.read(4) != b"PK\x03\x04":  # the zip file torch.save writes
+            raise ConfigError(f"--resume: {path} is not a checkpoint (not a file torch.save wrote)")
+    try:  # map_location: a GPU run's checkpoint loads on a CPU-only machine too
+        return _from_safe(torch.load(path, map_location="cpu", weights_only=True))
     except pickle.UnpicklingError:
         raise ConfigError(f"--resume: {path} holds more than tensors, numbers, strings, lists and dicts "
                           "(written by an older version of this script?), so it is not loaded") from None
+    except RuntimeError as e:
+        reason = str(e).splitlines()[0]
+        raise ConfigError(f"--resume: {path} is not a checkpoint, or a damaged one ({reason})") from None
 
 
 def _to_safe(x):

@@ -854,6 +854,9 @@ def open_run(args):
     """The run's folder (new, or the checkpoint's with --resume) and the checkpoint (or None)."""
     ckpt = load_checkpoint(args.resume) if args.resume else None
     if ckpt is not None:  # the restored optimizers, buffers and tracker hold the old setup: it must match
+        if set(ckpt["args"]) != set(vars(args)):
+            raise ConfigError(f"--resume: {args.resume} holds other options than this script's (written by "
+                              "another script, or another version of this one?)")
         # F, the frame budget, is part of the setup where the lr decay or Eq. 4.7's beta_t reads it
         frames_used = args.anneal_lr or getattr(args, "beta_schedule", None) == "parametric"
         may_change = [o for o in RUN_OPTIONS if not (frames_used and o == "total_timesteps")]
@@ -949,6 +952,8 @@ class Run:
 
     def write(self, metrics, timing):
         for name, row in (("metrics", metrics), ("timing", timing)):
+            if not row and name == "timing":  # the evaluation's row has no timing
+                continue
             self.files[name].write(json.dumps({"global_step": self.global_step, **row}) + "\n")
             self.files[name].flush()
         if self.wandb is not None:
@@ -1087,17 +1092,20 @@ def explained_variance(y_pred, y_true):
 
 
 def keep_rows_until(path, global_step):
-    """Drops a log's rows after the checkpoint's step: a killed run may have logged past its last
-    checkpoint, its last line perhaps half written."""
+    """Drops a log's rows after the checkpoint's step (a killed run may have logged past its last
+    checkpoint, its last line perhaps half written) and the evaluation's (a finished run's)."""
     kept = []
     with open(path) as f:
         for line in f:
             try:
-                step = json.loads(line)["global_step"]
+                row = json.loads(line)
+                step = row["global_step"]
             except (ValueError, TypeError, KeyError):  # a half-written line
                 break
             if step > global_step:
                 break
+            if any(k.startswith("eval/") for k in row):  # the resumed run evaluates again
+                continue
             kept.append(line if line.endswith("\n") else line + "\n")
     with open(path, "w") as f:
         f.writelines(kept)
@@ -1111,11 +1119,17 @@ def save_checkpoint(path, state):
 
 
 def load_checkpoint(path):
-    try:
-        return _from_safe(torch.load(path, weights_only=True))
+    with open(path, "rb") as f:
+        if f.read(4) != b"PK\x03\x04":  # the zip file torch.save writes
+            raise ConfigError(f"--resume: {path} is not a checkpoint (not a file torch.save wrote)")
+    try:  # map_location: a GPU run's checkpoint loads on a CPU-only machine too
+        return _from_safe(torch.load(path, map_location="cpu", weights_only=True))
     except pickle.UnpicklingError:
         raise ConfigError(f"--resume: {path} holds more than tensors, numbers, strings, lists and dicts "
                           "(written by an older version of this script?), so it is not loaded") from None
+    except RuntimeError as e:
+        reason = str(e).splitlines()[0]
+        raise ConfigError(f"--resume: {path} is not a checkpoint, or a damaged one ({reason})") from None
 
 
 def _to_safe(x):

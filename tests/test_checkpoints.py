@@ -241,3 +241,66 @@ def test_hetero_restore_loads_everything_its_checkpoint_holds(extra, tmp_path, m
     monkeypatch.setattr(ph, "restore", restore_then_compare)
     assert isinstance(run_main(ph, argv + ["--total-timesteps", "32", "--resume", str(path)]), dict)
     assert checked == [True]
+
+
+def as_if_saved_on_cuda(path):
+    """Rewrites a checkpoint's storage locations from cpu to cuda, as a GPU run writes them."""
+    import zipfile
+
+    with zipfile.ZipFile(path) as z:
+        files = {name: z.read(name) for name in z.namelist()}
+    pkl = next(name for name in files if name.endswith("data.pkl"))
+    assert b"X\x03\x00\x00\x00cpu" in files[pkl]
+    files[pkl] = files[pkl].replace(b"X\x03\x00\x00\x00cpu", b"X\x04\x00\x00\x00cuda")
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_STORED) as z:
+        for name, data in files.items():
+            z.writestr(name, data)
+
+
+@pytest.mark.parametrize("module", [pc, ph], ids=lambda m: m.__name__)
+def test_a_checkpoint_written_on_a_gpu_resumes_on_a_cpu(module, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    path = checkpoint_of(module, tmp_path)
+    as_if_saved_on_cuda(path)
+    with pytest.raises(RuntimeError):  # what the rewrite does to a plain load on a CPU-only machine
+        torch.load(path, weights_only=True)
+    state = module.load_checkpoint(path)
+    assert state["global_step"] > 0
+
+
+def test_a_resumed_finished_run_logs_one_evaluation(tmp_path, monkeypatch):
+    """The evaluation rows are written at the last checkpoint's step; a resume drops them (the run
+    evaluates again when it ends), so the logs hold one per finished run, not one per launch."""
+    import json
+
+    monkeypatch.chdir(tmp_path)
+    argv = SMALL + ["--run-name", "c", "--save-model", "--eval-episodes", "2"]
+    run_main(pc, argv)
+    run_main(pc, argv + ["--total-timesteps", "256", "--resume", str(tmp_path / "runs" / "c" / "checkpoint.pt")])
+    for name in ("metrics", "timing"):
+        rows = [json.loads(line) for line in (tmp_path / "runs" / "c" / f"{name}.jsonl").read_text().splitlines()]
+        assert [r["global_step"] for r in rows] == [64, 128, 192, 256, 256][:len(rows)] and len(rows) >= 4, rows
+    metrics = [json.loads(line) for line in (tmp_path / "runs" / "c" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["global_step"] for r in metrics if "eval/episodic_return" in r] == [256]
+
+
+@pytest.mark.parametrize("content", [b"", b"not a checkpoint\n", b"PK\x03\x04 cut short"],
+                         ids=["empty", "text", "damaged"])
+def test_a_resume_from_a_file_that_is_no_checkpoint_is_one_line(content, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "bad.pt").write_bytes(content)
+    capsys.readouterr()
+    assert run_main(pc, SMALL + ["--resume", str(tmp_path / "bad.pt")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--resume" in err[0] and "not a checkpoint" in err[0], err
+
+
+@pytest.mark.parametrize("module", [prnd, ph], ids=lambda m: m.__name__)
+def test_a_resume_from_another_scripts_checkpoint_is_one_line(module, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    path = checkpoint_of(pc, tmp_path)
+    argv = (HETERO + ["--map-dir", str(tmp_path / "maps")]) if module is ph else SMALL + ["--beta", "0.005"]
+    capsys.readouterr()
+    assert run_main(module, argv + ["--resume", str(path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "another script" in err[0], err
