@@ -6,10 +6,11 @@
 # 100 updates; launched again, a finished run is skipped and an interrupted one resumes. Then:
 #   python benchmarks/table33.py runs/table33/* --out results/plots/table33.png
 # Usage: bash benchmarks/table33_runs.sh [WORKDIR]
-set -u
+set -eu
+WORKDIR="$(cd "${1:-.}" && pwd)"  # relative to where the script is run from
 cd "$(dirname "$0")/.."
 SCRIPT="$(pwd)/ppo_hetero_centralized.py"
-cd "${1:-.}"
+cd "$WORKDIR"
 for run in CC_CC_sh_action_filter:2500 IC_IC:1500; do
   config=${run%%:*} episodes=${run##*:}
   d="runs/table33/${config}__seed1"

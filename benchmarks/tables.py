@@ -38,14 +38,23 @@ def read_summaries(workdir, grid, label, env_id, seeds):
         path = os.path.join(workdir, "runs", grid, label, f"{env_id}__seed{seed}", "summary.json")
         if os.path.isfile(path):
             with open(path) as f:
-                out.append(json.load(f))
+                summary = json.load(f)
+            # stopped before its budget, not at the optimal return: no verdict yet (not "> budget")
+            stopped_at_optimal = os.path.isfile(os.path.join(os.path.dirname(path), "stopped_at_optimal"))
+            summary["_unfinished"] = (summary.get("interrupted", False) and not stopped_at_optimal
+                                      and summary.get("frames_to_optimal") is None)
+            out.append(summary)
     return out
 
 
 def cell(summaries, n_seeds):
-    """(text, numbers) for one (experiment, env) cell; numbers feed the CSV."""
+    """(text, numbers) for one (experiment, env) cell; numbers feed the CSV. Unfinished runs are
+    left out of it and counted in a note."""
+    unfinished = sum(s.get("_unfinished", False) for s in summaries)
+    summaries = [s for s in summaries if not s.get("_unfinished", False)]
+    note = f" [{unfinished} unfinished]" if unfinished else ""
     if not summaries:
-        return "-", {"seeds": 0}
+        return "-" + note, {"seeds": 0, "unfinished": unfinished}
     budget = max(s["total_timesteps"] for s in summaries) / 1e6
     opt = [s.get("frames_to_optimal") for s in summaries]
     p95 = [s.get("frames_to_95_optimal") for s in summaries]
@@ -62,8 +71,9 @@ def cell(summaries, n_seeds):
     reached = sum(x is not None for x in opt)
     if 0 < reached < len(summaries):
         text += f" [{reached}/{len(summaries)} reached]"
-    if len(summaries) < n_seeds:
-        text += f" [{len(summaries)}/{n_seeds} seeds]"
+    if len(summaries) + unfinished < n_seeds:
+        text += f" [{len(summaries) + unfinished}/{n_seeds} seeds]"
+    text += note
     numbers = {"seeds": len(summaries), "budget_M": budget, "optimal_M": opt_m, "optimal95_M": p95_m,
                "reached": reached, "per_seed_optimal_M": [None if x is None else x / 1e6 for x in opt]}
     return text, numbers

@@ -235,6 +235,7 @@ def test_table_cells_reached_only_95_and_never(tmp_path):
         {"label": "never", "script": "ppo_counts.py", "flags": [], "envs": {env: 1_000_000}, "seeds": [1, 2]},
         {"label": "partial", "script": "ppo_counts.py", "flags": [], "envs": {env: 1_000_000}, "seeds": [1, 2, 3]},
         {"label": "missing", "script": "ppo_counts.py", "flags": [], "envs": {env: 1_000_000}, "seeds": [1]},
+        {"label": "running", "script": "ppo_counts.py", "flags": [], "envs": {env: 1_000_000}, "seeds": [1, 2, 3]},
     ], "hand")
     fake_run(tmp_path, "hand", "reached", env, 1, 500_000, 400_000)
     fake_run(tmp_path, "hand", "reached", env, 2, 700_000, 500_000)
@@ -243,10 +244,17 @@ def test_table_cells_reached_only_95_and_never(tmp_path):
     fake_run(tmp_path, "hand", "never", env, 1, None, None)
     fake_run(tmp_path, "hand", "never", env, 2, None, 900_000)
     fake_run(tmp_path, "hand", "partial", env, 1, 300_000, 200_000)
+    fake_run(tmp_path, "hand", "running", env, 1, 500_000, 400_000)
+    for seed, marker in ((2, False), (3, True)):  # stopped mid-run, and stopped by run_grid at the optimal return
+        run = fake_run(tmp_path, "hand", "running", env, seed, None, 300_000)
+        summary = json.loads((run / "summary.json").read_text())
+        (run / "summary.json").write_text(json.dumps({**summary, "interrupted": True, "global_step": 400_000}))
+        if marker:
+            (run / "stopped_at_optimal").write_text("")
     _, envs, rows = tables.build(grid, str(tmp_path), thesis_path=str(tmp_path / "none.json"))
     cells = {label: c[env][0] for label, c, _ in rows}
     assert cells == {"reached": "0.60 (0.45)", "only95": "> 1 (0.70) [1/2 reached]", "never": "> 1", "partial": "0.30 (0.20) [1/3 seeds]",
-                     "missing": "-"}
+                     "missing": "-", "running": "> 1 (0.35) [1/2 reached] [1 unfinished]"}
     md = tables.markdown(*tables.build(grid, str(tmp_path), thesis_path=str(tmp_path / "none.json")))
     assert md.splitlines()[0] == "| experiment | MN7S4 |" and "| reached | 0.60 (0.45) |" in md
     csv_rows = tables.csv_text(*tables.build(grid, str(tmp_path))).splitlines()
@@ -380,10 +388,10 @@ def test_the_reproduction_queue_names_runnable_grids(capsys):
 
     text = open(os.path.join(ROOT, "benchmarks", "reproduction_queue.sh")).read().replace("\\\n", " ")
     env = {"MN7S4": "MiniGrid-MultiRoom-N7-S4-v0", "MN7S8": "MiniGrid-MultiRoom-N7-S8-v0"}
-    lines = [line.strip() for line in text.splitlines() if line.strip().startswith("$G ")]
+    lines = [line.strip() for line in text.splitlines() if line.strip().startswith('"${G[@]}" ')]
     assert lines
     for line in lines:
-        words = [w[1:] if w.startswith("$") else w for w in shlex.split(line)[1:] if w != "$W"]
+        words = [w for w in shlex.split(line)[1:] if w != "${W[@]}"]
         argv = [env.get(w, w) for w in words]
         assert run_grid.main(argv + ["--dry-run"]) == 0, line
         assert "ppo_" in capsys.readouterr().out, line  # at least one run listed
@@ -440,7 +448,7 @@ def test_the_docstrings_thesis_setting_is_what_the_chapter_4_grids_run(script):
 
     doc = open(os.path.join(ROOT, script)).read().split('"""')[1]
     text = " ".join(doc.split())
-    m = re.search(r"The thesis's ch\. 4 setting \(the grids'\): ((?:--[\w-]+(?: [\d.]+)? ?)+)", text)
+    m = re.search(r"The thesis's ch\. 4 runs \(benchmarks/grids/\) pass ((?:--[\w-]+(?: \d+(?:\.\d+)?)? ?)+)", text)
     assert m, f"{script}: no line naming the thesis's ch. 4 setting"
     named = m.group(1).split()
     seen = 0
@@ -478,6 +486,8 @@ mkdir -p runs/$name && echo '{{"interrupted": false}}' > runs/$name/summary.json
     env = {**os.environ, "PATH": f"{stub.parent}:{os.environ['PATH']}"}
     script = os.path.join(ROOT, "benchmarks", "table33_runs.sh")
     run = lambda: subprocess.run(["bash", script, str(work)], env=env, capture_output=True, text=True, timeout=60)
+    missing = subprocess.run(["bash", script, str(tmp_path / "no such dir")], env=env, capture_output=True, timeout=60)
+    assert missing.returncode != 0 and not log.exists()  # no run started in the wrong folder
     assert run().returncode == 0
     calls = log.read_text().splitlines()
     assert [c.split("--config ")[1].split()[0] for c in calls] == ["CC_CC_sh_action_filter", "IC_IC"]
