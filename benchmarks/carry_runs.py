@@ -11,7 +11,8 @@ interrupted, or run_grid stopped it at the optimal return) keeps what the tables
 (config, summary, metrics, timing, logs) and leaves its checkpoint out; an unfinished one keeps
 its checkpoint too. Only the files of the run folder itself go (not its videos/ or wandb/
 folders), and no half-written file (*.tmp). An archive's bytes depend only on its files, so a run
-that did not change packs to the same archive again (and git stores it once).
+that did not change packs to the same archive again (and git stores it once). Unpack leaves a run
+alone where the one already here has come as far or further (its metrics.jsonl's last step).
 """
 
 import argparse
@@ -72,17 +73,43 @@ def pack(folder, workdir):
     print(f"{folder}: {len(found)} runs, {sum(map(len, found.values()))} files, {total / 1e6:.1f} MB")
 
 
+def last_step(lines):
+    """The global_step of a metrics.jsonl's last whole row (-1 if none)."""
+    step = -1
+    for line in lines:
+        try:
+            step = json.loads(line)["global_step"]
+        except (ValueError, TypeError, KeyError):  # a half-written last line
+            break
+    return step
+
+
 def unpack(folder, workdir):
+    """Puts the archives' runs into workdir/runs, except where the run there has come as far or
+    further (its metrics.jsonl's last step): an older archive never overwrites newer work."""
     archives = sorted(glob.glob(os.path.join(folder, "*.tar.gz")))
     if not archives:
         sys.exit(f"carry_runs: no archives in {folder}")
-    for archive in archives:
+    for archive in archives:  # all checked before any is unpacked
         with tarfile.open(archive) as tar:
             bad = [m.name for m in tar.getmembers() if not m.name.startswith("runs/")]
-            if bad:
-                sys.exit(f"carry_runs: {archive} holds files outside runs/ ({bad[0]}); not unpacked")
+        if bad:
+            sys.exit(f"carry_runs: {archive} holds files outside runs/ ({bad[0]}); nothing unpacked")
+    kept = 0
+    for archive in archives:
+        with tarfile.open(archive) as tar:
+            metrics = next((m for m in tar.getmembers() if m.name.endswith("/metrics.jsonl")), None)
+            here = os.path.join(workdir, metrics.name) if metrics is not None else None
+            if here is not None and os.path.isfile(here):
+                with open(here) as f:
+                    ours = last_step(f)
+                theirs = last_step(tar.extractfile(metrics).read().decode().splitlines())
+                if ours >= theirs:
+                    print(f"{os.path.dirname(here)}: kept (at step {ours:,} here, {theirs:,} in {archive})")
+                    kept += 1
+                    continue
             tar.extractall(workdir, filter="data")  # "data": no absolute paths, links out or devices
-    print(f"{folder}: {len(archives)} runs unpacked into {os.path.join(workdir, 'runs')}")
+    print(f"{folder}: {len(archives) - kept} runs unpacked into {os.path.join(workdir, 'runs')}, {kept} kept")
 
 
 if __name__ == "__main__":

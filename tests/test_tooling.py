@@ -560,6 +560,13 @@ def test_carry_runs_keeps_the_checkpoints_of_unfinished_runs_only(tmp_path):
     assert carried == sorted(expect)
     for path in carried:
         assert (new / path).read_bytes() == (old / path).read_bytes()
+    # a run that went on here is kept; one that is behind the archive is brought up to it
+    (new / going.relative_to(old) / "metrics.jsonl").write_text('{"global_step": 2}\n{"global_step": 3}\n')
+    (new / done.relative_to(old) / "metrics.jsonl").write_text('{"global_step": 0}\n')
+    out = run("unpack", str(carry), "--workdir", str(new))
+    assert out.returncode == 0 and "1 runs unpacked" in out.stdout and "2 kept" in out.stdout, out.stdout  # the same: kept
+    assert (new / going.relative_to(old) / "metrics.jsonl").read_text().count("\n") == 2
+    assert (new / done.relative_to(old) / "metrics.jsonl").read_bytes() == (done / "metrics.jsonl").read_bytes()
     bad = tmp_path / "bad"
     bad.mkdir()
     with tarfile.open(bad / "x.tar.gz", "w:gz") as tar:
