@@ -6,8 +6,8 @@
 curves: one figure per env id of the grid; per experiment, the mean over seeds of the
 100-episode mean extrinsic return against frames, with the min-max band over seeds, and the
 optimal return (black) and 95% of it (brown) as horizontal lines. Seeds are put on a common
-frame axis by holding each run's last value; a run stopped early (at the optimal return) is
-drawn up to where it stopped.
+frame axis; a run stopped early (at the optimal return) is drawn up to where it stopped, and past
+that point the mean and band are of the seeds still running (so the mean can step down there).
 
 heatmaps: every 2-D array saved as a .npy file in the run folder (for example the visitation
 counts and value-difference maps of ppo_hetero_centralized.py) becomes one image.
