@@ -1239,8 +1239,10 @@ def tracker_metrics(trackers):
         name = AGENTS[k]
         logs.update({f"{name}/success_rate": tr.success_rate(), f"{name}/steps_to_goal": tr.steps_to_goal(),
                      f"{name}/episodes": tr.episodes, f"{name}/games": tr.games,
-                     f"{name}/game_success_rate": tr.game_success_rate()})
+                     f"{name}/game_success_rate": tr.game_success_rate(),
+                     f"{name}/episodes_to_90_success": tr.episodes_to_90})  # None until reached
     logs["skilled/success_rate_opt"] = trackers[0].opt_rate()
+    logs["skilled/episodes_to_80_success_opt"] = trackers[0].episodes_to_80_opt
     rates = [tr.success_rate() for tr in trackers if tr.success]
     logs["charts/episodic_return"] = float(np.mean(rates)) if rates else float("nan")  # mean success
     return logs

@@ -66,7 +66,12 @@ def row(run_dir):
     for agent, key, mark, field in (("skilled", "success_rate", 0.9, "episodes_to_90_success"),
                                     ("non_skilled", "success_rate", 0.9, "episodes_to_90_success"),
                                     ("skilled", "success_rate_opt", 0.8, "episodes_to_80_success_opt")):
-        n = summary[agent][field] if finished else first_episode(rows, agent, key, mark)
+        if finished:
+            n = summary[agent][field]
+        elif rows and f"{agent}/{field}" in rows[-1]:  # the script's own count, with its rule after a resume
+            n = rows[-1][f"{agent}/{field}"]
+        else:  # logs from before Dec 18 2026
+            n = first_episode(rows, agent, key, mark)
         cells.append(f"{n:,}" if n is not None else f"> {last.get(f'{agent}/episodes', 0):,}")
     for agent in AGENTS:
         steps = summary[agent]["steps_to_goal"] if finished else last.get(f"{agent}/steps_to_goal")

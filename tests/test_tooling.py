@@ -429,8 +429,14 @@ def test_table33_reads_hetero_runs_beside_the_thesis(tmp_path, capsys):
         "interrupted": True,
         "skilled": {"episodes_to_90_success": 7, "episodes_to_80_success_opt": 7, "steps_to_goal": 1.0},
         "non_skilled": {"episodes_to_90_success": 7, "steps_to_goal": 1.0}})
+    # since Dec 18 2026 the script logs its own counts: after a resume its window rule can leave a
+    # crossing in the rows uncounted (None here), and the table follows the script
+    resumed = run("resumed", "PPO", [{**r(150, 0.91, 0.0, 150, 0.95), "skilled/episodes_to_90_success": None,
+                                      "non_skilled/episodes_to_90_success": 140,
+                                      "skilled/episodes_to_80_success_opt": None}])
     png = tmp_path / "plots" / "t.png"
-    lines = table33.main([running, done, stopped, "--out", str(png)])
+    lines = table33.main([running, done, stopped, resumed, "--out", str(png)])
+    assert "| PPO (running) | > 150 | 140 | > 150 |" in "\n".join(lines), lines
     assert lines[2] == "| CC_CC_sh_action_filter (running) | 150 | 120 | > 150 | 420.5 | 480.2 |"
     assert lines[3].startswith("| CC_CC_sh_action_filter, thesis | 1208 | 858 | 2378 |")
     assert lines[4] == "| IC_IC | > 300 | 2 | > 300 | 1200.0 | 999.0 |"
