@@ -26,19 +26,17 @@ import matplotlib
 matplotlib.use("Agg")  # files only, no display
 import matplotlib.pyplot as plt  # noqa: E402
 
-from tables import SHORT  # noqa: E402  (benchmarks/ is on the path when run as a script)
+from tables import SHORT, read_metrics  # noqa: E402  (benchmarks/ is on the path when run as a script)
 
 
 def load_curve(run_dir):
     """(frames, returns) of one run, from its metrics.jsonl (NaN rows, before any episode, dropped)."""
     frames, returns = [], []
-    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
-        for line in f:
-            m = json.loads(line)
-            r = m.get("charts/episodic_return")
-            if r is not None and r == r:
-                frames.append(m["global_step"])
-                returns.append(r)
+    for m in read_metrics(os.path.join(run_dir, "metrics.jsonl")):
+        r = m.get("charts/episodic_return")
+        if r is not None and r == r:
+            frames.append(m["global_step"])
+            returns.append(r)
     return np.asarray(frames, dtype=np.float64), np.asarray(returns, dtype=np.float64)
 
 

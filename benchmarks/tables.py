@@ -32,6 +32,18 @@ SHORT = {  # the thesis's names for the envs
 }
 
 
+def read_metrics(path):
+    """A metrics.jsonl's rows, up to a half-written last line (a run killed while writing it)."""
+    rows = []
+    with open(path) as f:
+        for line in f:
+            try:
+                rows.append(json.loads(line))
+            except ValueError:
+                break
+    return rows
+
+
 def read_summaries(workdir, grid, label, env_id, seeds):
     out = []
     for seed in seeds:
@@ -116,8 +128,7 @@ def per_run(grid_path, workdir="."):
                     continue
                 s, after, metrics = summary[0], [], os.path.join(run_dir, "metrics.jsonl")
                 if s.get("frames_to_optimal") is not None and os.path.isfile(metrics):
-                    with open(metrics) as f:
-                        logged = [json.loads(line) for line in f]
+                    logged = read_metrics(metrics)
                     after = [r["charts/episodic_return"] for r in logged
                              if "charts/episodic_return" in r and r["global_step"] >= s["frames_to_optimal"]]
                 rows.append((exp["label"], env_id, seed, {

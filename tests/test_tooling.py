@@ -268,7 +268,7 @@ def test_per_run_table_gives_the_lowest_return_after_optimal(tmp_path, capsys):
     logged = [(100, 0.2), (200, 0.91), (300, 0.5), (400, 0.8)]  # reached at 200, collapsed to 0.5
     run = fake_run(tmp_path, "hand", "raw", env, 1, 200, 150)
     (run / "metrics.jsonl").write_text("".join(json.dumps({"global_step": g, "charts/episodic_return": r}) + "\n"
-                                               for g, r in logged))
+                                               for g, r in logged) + '{"global_step": 5')  # killed mid-line
     summary = json.loads((run / "summary.json").read_text())
     (run / "summary.json").write_text(json.dumps({**summary, "final_episodic_return": 0.8}))
     fake_run(tmp_path, "hand", "raw", env, 2, None, None)
@@ -304,6 +304,7 @@ def test_curves_and_heatmaps_are_written(tmp_path):
             f.write(json.dumps({"global_step": 0, "charts/episodic_return": float("nan")}) + "\n")
             for k in range(1, 11):
                 f.write(json.dumps({"global_step": 1000 * k, "charts/episodic_return": slope * k / 10}) + "\n")
+            f.write('{"global_step": 11000, "charts/epis')  # a run killed while writing its last line
     written = plots.curves(grid, str(tmp_path), str(tmp_path / "png"))
     assert [os.path.basename(p) for p in written] == ["curves__MN7S4.png"]
     assert open(written[0], "rb").read(8) == b"\x89PNG\r\n\x1a\n"
