@@ -667,8 +667,7 @@ def train(args):  # args arrive resolved (resolve_args): the preset and the setu
         if args.save_model and update % args.checkpoint_interval == 0:
             save_checkpoint(run_dir, checkpoint_state(args, update, global_step, saved))
 
-    stopped = stop_flag.stop
-    stop_flag.restore()
+    stopped = stop_flag.stop  # the handlers stay until the summary is out: a late SIGTERM must not kill it
     for e in envs:
         e.close()
     if args.save_model or stopped:
@@ -676,6 +675,7 @@ def train(args):  # args arrive resolved (resolve_args): the preset and the setu
     save_maps(run_dir, maps.arrays(), args.save_images)
     summary = write_summary(args, run_dir, global_step, update, stopped, clock, trackers)
     run_logger.close(summary)
+    stop_flag.restore()
     return summary
 
 

@@ -951,20 +951,21 @@ class Run:
             "tracker": self.tracker.state_dict(), "rng": rng})
 
     def finish(self, policy, device, **extra):
-        """After the loop: a checkpoint if interrupted, evaluation, summary.json. Returns the summary."""
-        for s, h in self.old_handlers.items():
-            signal.signal(s, h)
-        if self.stop and not (self.args.save_model and self.update % self.args.checkpoint_interval == 0):
+        """After the loop: a checkpoint if interrupted, evaluation, summary.json. Returns the summary.
+        The signal handlers stay until the end: a SIGTERM now (run_grid's, at the optimal return)
+        must not kill the run before its summary is written."""
+        stopped = self.stop
+        if stopped and not (self.args.save_model and self.update % self.args.checkpoint_interval == 0):
             self.checkpoint()  # an interrupted run can always be resumed
         eval_stats = {}
-        if self.args.eval_episodes > 0 and not self.stop:
+        if self.args.eval_episodes > 0 and not stopped:
             eval_stats = evaluate(policy, self.args, self.run_dir, device, self.args.eval_episodes)
             self.write(eval_stats, {})
         args, t = self.args, self.tracker
         summary = {
             "run_dir": self.run_dir, "env_id": args.env_id, "seed": args.seed,
             "global_step": self.global_step, "total_timesteps": args.total_timesteps, "updates": self.update,
-            "episodes": t.episodes, "interrupted": self.stop, "final_episodic_return": t.mean_return(),
+            "episodes": t.episodes, "interrupted": stopped, "final_episodic_return": t.mean_return(),
             "optimal_return": t.optimal, "frames_to_optimal": t.frames_to_optimal,
             "frames_to_95_optimal": t.frames_to_95, **extra,
             "wall_time_s": time.time() - self.start_time, "SPS": self.sps(), **eval_stats,
@@ -977,6 +978,8 @@ class Run:
             self.wandb.summary.update({k: v for k, v in summary.items()
                                        if isinstance(v, (int, float, type(None)))})
             self.wandb.finish()
+        for s, h in self.old_handlers.items():
+            signal.signal(s, h)
         return summary
 
 

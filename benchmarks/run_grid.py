@@ -106,11 +106,13 @@ def status(run_dir):
     summary = os.path.join(run_dir, "summary.json")
     if os.path.isfile(os.path.join(run_dir, "stopped_at_optimal")):
         return "done"
-    if os.path.isfile(summary):
+    try:
         with open(summary) as f:
             s = json.load(f)
-        if s.get("interrupted") is False:  # its budget's last whole batch may end short of it
-            return "done"
+    except (OSError, ValueError):  # none yet, or half written by a killed script: no verdict
+        s = {}
+    if s.get("interrupted") is False:  # its budget's last whole batch may end short of it
+        return "done"
     return "resume" if os.path.isfile(os.path.join(run_dir, "checkpoint.pt")) else "new"
 
 
@@ -146,7 +148,8 @@ def start(run, grid_name, workdir, workers, python, extra):
     os.makedirs(run_dir, exist_ok=True)
     cmd = command(run, grid_name, workers, python, extra)
     if state == "resume":
-        cmd += ["--resume", os.path.join(run_dir, "checkpoint.pt")]
+        # absolute: the run starts in workdir, where a relative run_dir would point elsewhere
+        cmd += ["--resume", os.path.abspath(os.path.join(run_dir, "checkpoint.pt"))]
     path = os.path.join(run_dir, "stdout.log")
     log = open(path, "a")
     log.write(("" if ends_a_line(path) else "\n") + f"$ {shlex.join(cmd)}\n")  # a launch's first line
@@ -171,6 +174,27 @@ def run_local(runs, grid_name, workdir, workers, stop_at_optimal, python=sys.exe
     """Runs the grid with at most `workers` runs at a time. Returns {run name: return code}."""
     pending, running, results = list(runs), [], {}
     total = len(runs)
+    # a SIGTERM (a cluster's time limit, kill) ends this loop through the finally below, which passes
+    # it on to the runs: each checkpoints after its update and stops, none is left running alone
+    old_handler = signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
+    forward = True
+    try:
+        return _run_local(pending, running, results, total, grid_name, workdir, workers, stop_at_optimal,
+                          python, extra, poll_s)
+    except KeyboardInterrupt:  # Ctrl-C reached the runs too (one process group); a second signal kills them
+        forward = False
+        raise
+    finally:
+        signal.signal(signal.SIGTERM, old_handler)
+        for _, proc, _, _ in running:
+            if forward and proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        for _, proc, _, _ in running:
+            proc.wait()
+
+
+def _run_local(pending, running, results, total, grid_name, workdir, workers, stop_at_optimal, python, extra,
+               poll_s):
     while pending or running:
         while pending and len(running) < workers:
             run = pending.pop(0)

@@ -304,3 +304,26 @@ def test_a_resume_from_another_scripts_checkpoint_is_one_line(module, tmp_path, 
     assert run_main(module, argv + ["--resume", str(path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "another script" in err[0], err
+
+
+@pytest.mark.parametrize("module", [pc, ph], ids=lambda m: m.__name__)
+def test_a_sigterm_while_the_summary_is_written_does_not_kill_the_run(module, tmp_path, monkeypatch):
+    """run_grid --stop-at-optimal signals a run when it reads the optimal line, which can be during
+    the run's last steps: the run's own handler must still be in place then (the default kills)."""
+    import json
+
+    monkeypatch.chdir(tmp_path)
+    handlers = []
+    real_dump = json.dump
+
+    def dump(obj, f, **kw):  # summary.json is written with json.dump
+        if isinstance(obj, dict) and "interrupted" in obj:
+            handlers.append(signal.getsignal(signal.SIGTERM))
+        return real_dump(obj, f, **kw)
+
+    monkeypatch.setattr(module.json, "dump", dump)
+    before = signal.getsignal(signal.SIGTERM)
+    argv = (HETERO + ["--map-dir", str(tmp_path / "maps")]) if module is ph else SMALL
+    assert isinstance(run_main(module, argv + ["--run-name", "s"]), dict)
+    assert handlers and all(h is not before and callable(h) and h is not signal.SIG_DFL for h in handlers)
+    assert signal.getsignal(signal.SIGTERM) is before  # put back when the run is over

@@ -50,6 +50,15 @@ def test_runner_runs_a_grid_and_skips_finished_runs(tmp_path, capsys):
     assert capsys.readouterr().out.count("skip") == 2
 
 
+def test_a_damaged_summary_is_no_verdict(tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "summary.json").write_text('{"interrupted": fal')  # a script killed while writing it
+    assert run_grid.status(str(run)) == "new"
+    (run / "checkpoint.pt").write_bytes(b"")
+    assert run_grid.status(str(run)) == "resume"
+
+
 def test_a_finished_run_whose_budget_is_not_a_whole_number_of_batches_is_done(tmp_path):
     # 3M frames in batches of 128 end at 2,999,936: relaunched, such a run was resumed for nothing,
     # and the empty launch's summary (wall time 0, SPS 0) replaced the run's
@@ -66,7 +75,7 @@ def test_a_finished_run_whose_budget_is_not_a_whole_number_of_batches_is_done(tm
     assert run_grid.status(str(run)) == "resume"
 
 
-def test_runner_resumes_an_interrupted_run(tmp_path, capsys):
+def test_runner_resumes_an_interrupted_run(tmp_path, capsys, monkeypatch):
     grid = tiny_grid(tmp_path, budget=512)
     run = tmp_path / "runs" / "tiny" / "counts" / "MiniGrid-Empty-5x5-v0__seed1"
     # a run interrupted after 2 updates: its checkpoint and an interrupted summary
@@ -77,11 +86,33 @@ def test_runner_resumes_an_interrupted_run(tmp_path, capsys):
     summary["interrupted"] = True
     (run / "summary.json").write_text(json.dumps(summary))
     assert run_grid.status(str(run)) == "resume"
-    assert run_grid.main([grid, "--workers", "1", "--workdir", str(tmp_path), "--seeds", "1"]) == 0
+    monkeypatch.chdir(tmp_path.parent)  # a relative --workdir: the run starts in it, so --resume must not be relative
+    assert run_grid.main([grid, "--workers", "1", "--workdir", tmp_path.name, "--seeds", "1"]) == 0
     assert "--resume" in (run / "stdout.log").read_text()
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert [r["update"] for r in rows] == [1, 2, 3, 4]  # went on from update 2
     assert run_grid.status(str(run)) == "done"
+
+
+def test_a_sigterm_to_the_runner_stops_its_runs_with_a_checkpoint(tmp_path):
+    """A cluster's time limit or a kill: the runner passes the signal on and waits, so no run goes on
+    alone (orphaned, a core busy and nobody to stop it) and each can be resumed."""
+    grid = tiny_grid(tmp_path, budget=50_000_000)
+    run = tmp_path / "runs" / "tiny" / "counts" / "MiniGrid-Empty-5x5-v0__seed1"
+    runner = subprocess.Popen([sys.executable, os.path.join(ROOT, "benchmarks", "run_grid.py"), grid, "--workers", "1",
+                               "--workdir", str(tmp_path), "--seeds", "1"], stdout=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and not (run / "metrics.jsonl").is_file():
+            time.sleep(0.5)
+        runner.send_signal(signal.SIGTERM)
+        runner.wait(timeout=120)
+        summary = json.loads((run / "summary.json").read_text())
+        assert summary["interrupted"] is True and (run / "checkpoint.pt").is_file()
+        assert run_grid.status(str(run)) == "resume"
+    finally:
+        runner.kill()
+        subprocess.run(["pkill", "-f", str(tmp_path)], check=False)  # an orphan, had the runner left one
 
 
 def test_runner_stops_a_run_at_the_optimal_return(tmp_path, monkeypatch, capsys):
