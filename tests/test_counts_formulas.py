@@ -132,3 +132,5 @@ def test_optimal_tracker_restores_its_own_window():
 def test_explained_variance():
     assert pc.explained_variance(np.array([1.0, 2.0, 3.0]), np.array([1.0, 2.0, 3.0])) == pytest.approx(1.0)
     assert pc.explained_variance(np.array([2.0, 2.0, 2.0]), np.array([1.0, 2.0, 3.0])) == pytest.approx(0.0)
+    # 1 - Var(y - y_pred) / Var(y): a constant offset is explained (R^2, 1 - MSE / Var, would say -0.5)
+    assert pc.explained_variance(np.array([2.0, 3.0, 4.0]), np.array([1.0, 2.0, 3.0])) == pytest.approx(1.0)

@@ -289,7 +289,9 @@ def test_thesis_im_networks_are_orthogonal(im_network):
         assert orthogonal_with_gain(linears[-1].weight, 1.0) and not any(m.bias.any() for m in linears)
     r = prnd.RND(OBS_SHAPE, im_network, obs_norm=False, thesis_nets=True)
     assert r.target.scale.tolist() == [1.0, 1.0, 1.0]
-    assert all(orthogonal_with_gain(m.weight, math.sqrt(2)) for m in r.predictor.net if isinstance(m, nn.Conv2d))
+    for net in (r.target.net, r.predictor.net):
+        layers = [m for m in net if isinstance(m, (nn.Conv2d, nn.Linear))]
+        assert layers and all(orthogonal_with_gain(m.weight, math.sqrt(2)) for m in layers)
 
 
 @pytest.mark.parametrize("module", [pride, picm])

@@ -1,5 +1,5 @@
-"""The MiniGrid PPO update (the [shared:ppo] block, identical in every MiniGrid script) checked by
-hand on a tiny batch: the clipped surrogate, the entropy bonus's sign, the value loss and its
+"""The MiniGrid PPO update, both copies (the [shared:ppo_ngu] block of ppo_counts, ppo_rnd and ppo_ride,
+and the [shared:ppo] block of ppo_icm, ppo_bebold and ppo_rapid_bebold), checked by hand on a tiny batch: the clipped surrogate, the entropy bonus's sign, the value loss and its
 clipped form, per-minibatch advantage normalisation, the target-KL stop and gradient clipping.
 
 The batch's old log-probs are set so that the first step's ratios are chosen numbers; an SGD
@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+import ppo_bebold as pb
 import ppo_counts as pc
 
 B = 8
@@ -26,9 +27,15 @@ class RecordingSGD(torch.optim.SGD):
         return super().step(closure)
 
 
-def setup(seed=0, **kw):
+@pytest.fixture(params=[pc, pb], ids=["ppo_ngu", "ppo"])
+def m(request):
+    """The script whose block is checked: ppo_counts for [shared:ppo_ngu], ppo_bebold for [shared:ppo]."""
+    return request.param
+
+
+def setup(m, seed=0, **kw):
     torch.manual_seed(seed)
-    agent = pc.Agent((7, 7, 3), 3, "lightweight")
+    agent = m.Agent((7, 7, 3), 3, "lightweight")
     obs = torch.randint(0, 6, (B, 7, 7, 3)).float()
     actions = torch.randint(0, 3, (B,))
     with torch.no_grad():
@@ -38,7 +45,7 @@ def setup(seed=0, **kw):
          "returns": v + torch.linspace(-1.0, 1.0, B), "values": v + torch.linspace(0.5, -0.5, B), "extra": None}
     defaults = dict(update_epochs=1, num_minibatches=1, norm_adv=False, clip_coef=0.2, clip_vloss=False,
                     ent_coef=0.0, vf_coef=0.5, max_grad_norm=1e9, target_kl=None)
-    args = pc.Args(**{**defaults, **kw})
+    args = m.Args(**{**defaults, **kw})
     return agent, b, args
 
 
@@ -74,10 +81,10 @@ def assert_same_grads(got, expected):
 
 
 @pytest.mark.parametrize("clip_coef", [0.2, 0.6])
-def test_clipped_surrogate_and_its_statistics(clip_coef):
-    agent, b, args = setup(clip_coef=clip_coef)
+def test_clipped_surrogate_and_its_statistics(m, clip_coef):
+    agent, b, args = setup(m, clip_coef=clip_coef)
     opt = RecordingSGD(agent.parameters())
-    stats = pc.ppo_update(agent, opt, args, b, "cpu")
+    stats = m.ppo_update(agent, opt, args, b, "cpu")
     r, A = RATIOS, ADV
     pg = torch.maximum(-A * r, -A * torch.clamp(r, 1 - clip_coef, 1 + clip_coef)).mean()
     assert stats["losses/policy_loss"] == pytest.approx(pg.item(), abs=1e-5)
@@ -89,12 +96,12 @@ def test_clipped_surrogate_and_its_statistics(clip_coef):
 
 
 @pytest.mark.parametrize("clip_vloss", [False, True])
-def test_value_loss_and_its_clipped_form(clip_vloss):
+def test_value_loss_and_its_clipped_form(m, clip_vloss):
     # clip 0.25, not 0.3: RATIOS holds 0.7 and 1.3, where the surrogate's clip would sit on the
     # boundary and the last bit of exp() (other on AVX2 and AVX512 kernels) decide its gradient
-    agent, b, args = setup(clip_vloss=clip_vloss, clip_coef=0.25)
+    agent, b, args = setup(m, clip_vloss=clip_vloss, clip_coef=0.25)
     opt = RecordingSGD(agent.parameters())
-    stats = pc.ppo_update(agent, opt, args, b, "cpu")
+    stats = m.ppo_update(agent, opt, args, b, "cpu")
     with torch.no_grad():
         _, v = agent(b["obs"])
     R, V_old = b["returns"], b["values"]
@@ -108,11 +115,11 @@ def test_value_loss_and_its_clipped_form(clip_vloss):
     assert_same_grads(opt.grads[0], grads_of(agent, loss_by_hand(agent, b, args)[0]))
 
 
-def test_the_entropy_bonus_is_subtracted_from_the_loss():
-    agent, b, args = setup(ent_coef=0.5, vf_coef=0.0)
+def test_the_entropy_bonus_is_subtracted_from_the_loss(m):
+    agent, b, args = setup(m, ent_coef=0.5, vf_coef=0.0)
     b["advantages"] = torch.zeros(B)  # no policy-gradient signal: only the entropy term moves the actor
     opt = RecordingSGD(agent.parameters())
-    stats = pc.ppo_update(agent, opt, args, b, "cpu")
+    stats = m.ppo_update(agent, opt, args, b, "cpu")
     _, _, _, entropy = loss_by_hand(agent, b, args)
     assert stats["losses/entropy"] == pytest.approx(entropy.item(), rel=1e-5)
     assert_same_grads(opt.grads[0], grads_of(agent, -0.5 * entropy))
@@ -121,15 +128,15 @@ def test_the_entropy_bonus_is_subtracted_from_the_loss():
         agent.actor[-1].weight.mul_(300.0)
     before = loss_by_hand(agent, b, args)[3].item()
     assert before < 0.9 * np.log(3)
-    pc.ppo_update(agent, torch.optim.SGD(agent.parameters(), lr=1e-3), args, b, "cpu")
+    m.ppo_update(agent, torch.optim.SGD(agent.parameters(), lr=1e-3), args, b, "cpu")
     assert loss_by_hand(agent, b, args)[3].item() > before
 
 
-def test_advantages_are_normalised_per_minibatch():
-    agent, b, args = setup(norm_adv=True, num_minibatches=2)
+def test_advantages_are_normalised_per_minibatch(m):
+    agent, b, args = setup(m, norm_adv=True, num_minibatches=2)
     opt = RecordingSGD(agent.parameters())
     np.random.seed(3)
-    pc.ppo_update(agent, opt, args, b, "cpu")
+    m.ppo_update(agent, opt, args, b, "cpu")
     np.random.seed(3)  # the update's own shuffle, replayed
     inds = np.arange(B)
     np.random.shuffle(inds)
@@ -144,17 +151,17 @@ def test_advantages_are_normalised_per_minibatch():
 
 
 @pytest.mark.parametrize("target_kl, steps", [(None, 3 * 2), (1e-3, 2), (10.0, 3 * 2)])
-def test_target_kl_stops_the_epochs_after_the_one_that_overshot(target_kl, steps):
-    agent, b, args = setup(update_epochs=3, num_minibatches=2, target_kl=target_kl)
+def test_target_kl_stops_the_epochs_after_the_one_that_overshot(m, target_kl, steps):
+    agent, b, args = setup(m, update_epochs=3, num_minibatches=2, target_kl=target_kl)
     opt = RecordingSGD(agent.parameters())
-    pc.ppo_update(agent, opt, args, b, "cpu")  # the ratios above give an approx KL of ~0.06
+    m.ppo_update(agent, opt, args, b, "cpu")  # the ratios above give an approx KL of ~0.06
     assert len(opt.grads) == steps
 
 
-def test_gradients_are_clipped_to_max_grad_norm_over_the_whole_agent():
-    agent, b, args = setup(max_grad_norm=1e-3)
+def test_gradients_are_clipped_to_max_grad_norm_over_the_whole_agent(m):
+    agent, b, args = setup(m, max_grad_norm=1e-3)
     opt = RecordingSGD(agent.parameters())
-    pc.ppo_update(agent, opt, args, b, "cpu")
+    m.ppo_update(agent, opt, args, b, "cpu")
     full = grads_of(agent, loss_by_hand(agent, b, args)[0])
     full_norm = torch.sqrt(sum((g ** 2).sum() for g in full))
     got_norm = torch.sqrt(sum((g ** 2).sum() for g in opt.grads[0]))
