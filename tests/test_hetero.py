@@ -337,11 +337,15 @@ def _update_batch(actor, T=4, N=2, ratio=1.0, adv=None, seed=0, n_actions=5):
 def test_ppo_update_uses_the_advantages_as_they_are_unless_norm_adv(norm_adv):
     args = ph.resolve_args(ph.Args(update_epochs=1, norm_adv=norm_adv))
     actor, critic = ph.Actor(5), ph.Critic("centralized")
-    b = _update_batch(actor, adv=np.array([[0.5, 0.0], [0.0, 0.1], [0.0, 0.0], [1.0, 0.2]], np.float32))
+    b = _update_batch(actor, ratio=1.5, adv=np.array([[0.5, 0.0], [0.0, 0.1], [0.0, 0.0], [1.0, -0.2]], np.float32))
     logs = ph.ppo_update(actor, torch.optim.Adam(actor.parameters()), critic, torch.optim.Adam(critic.parameters()),
                          b, args, 0)
-    # first epoch: ratio 1, so the surrogate is -mean(A): 0 once normalised
-    expected = 0.0 if norm_adv else -b["adv"].mean()
+    # first epoch: ratio 1.5 for every sample, clipped to 1.2 where A > 0, so the loss depends on the
+    # advantages' scale as well as their centre: mean over samples of max(-1.5 A, -1.2 A)
+    A = torch.as_tensor(b["adv"]).reshape(-1)
+    if norm_adv:
+        A = (A - A.mean()) / (A.std() + 1e-8)
+    expected = torch.maximum(-1.5 * A, -1.2 * A).mean().item()
     assert logs["skilled/policy_loss"] == pytest.approx(expected, abs=1e-5)
 
 
@@ -429,7 +433,9 @@ def test_capture_video_records_game_0_of_each_agent(tmp_path, monkeypatch):
 
 def test_capture_video_without_moviepy_is_one_line(capsys, monkeypatch):
     hide_module(monkeypatch, "moviepy")
-    monkeypatch.setattr(ph, "make_envs", ph.make_agent_envs, raising=False)
+    monkeypatch.setattr(ph, "make_envs", ph.make_agent_envs, raising=False)  # the helper patches make_envs
+    monkeypatch.setattr(ph, "make_agent_envs", lambda *a, **k: pytest.fail("an env was built"))
+    monkeypatch.setattr(ph, "map_path", lambda *a, **k: pytest.fail("a map was built"))
     assert_one_line_error(ph, ["--capture-video"], "--capture-video needs the optional package moviepy", capsys, monkeypatch)
 
 
