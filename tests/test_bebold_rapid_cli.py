@@ -216,9 +216,17 @@ def test_default_minibatch_and_learning_rate(module):
 ])
 def test_rapid_options_run(extra, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    summary = run_main(pr, SMALL + extra + ["--run-name", "o", "--bc-batch-size", "8"])
+    clips = []  # the max_grad_norm of every BC step
+    real_bc = pr.bc_update
+    monkeypatch.setattr(pr, "bc_update", lambda agent, opt, buffer, batch, clip, device: (
+        clips.append(clip), real_bc(agent, opt, buffer, batch, clip, device))[1])
+    summary = run_main(pr, SMALL + extra + ["--run-name", "o", "--bc-batch-size", "8", "--save-model"])
     rows = read_jsonl(tmp_path / "runs" / "o" / "metrics.jsonl")
     assert summary["global_step"] == 512
+    old_bc = "--bc-learning-rate" in extra  # BC's lr and clip as before Dec 15 2026; else 1e-4 and none
+    bc_lr = pr.load_checkpoint(tmp_path / "runs" / "o" / "checkpoint.pt")["bc_optimizer"]["param_groups"][0]["lr"]
+    assert bc_lr == (3e-4 if old_bc else 1e-4)
+    assert clips and set(clips) == {0.5 if old_bc else None}
     if extra[1] == "none":  # RAPID alone: no intrinsic reward at all
         assert all(r["charts/intrinsic_reward"] == 0.0 for r in rows)
     else:

@@ -85,7 +85,12 @@ def test_smoke_run_writes_config_metrics_and_summary(tmp_path, monkeypatch):
 ])
 def test_options_run(extra, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
+    divided = []  # what train passes for --divide-by-one-plus-beta
+    real_combine = pc.combine_rewards
+    monkeypatch.setattr(pc, "combine_rewards", lambda r_ext, r_int, beta, divide=False: (
+        divided.append(divide), real_combine(r_ext, r_int, beta, divide))[1])
     summary = run_main(SMALL + extra + ["--run-name", "opt"])
+    assert divided == [("--divide-by-one-plus-beta" in extra)] * 4
     rows = read_jsonl(tmp_path / "runs" / "opt" / "metrics.jsonl")
     assert summary["global_step"] == 512 and len(rows) == 4
     if "parametric" in extra:  # beta decays along Eq. 4.7
