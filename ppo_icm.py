@@ -876,14 +876,17 @@ class Run:
         """After the loop: a checkpoint if interrupted, evaluation, summary.json. Returns the summary.
         The signal handlers stay until the end: a SIGTERM now (run_grid's, at the optimal return)
         must not kill the run before its summary is written."""
-        stopped = self.stop
-        if stopped and not (self.args.save_model and self.update % self.args.checkpoint_interval == 0):
+        args = self.args
+        # a stop in the last update stops nothing; one before the first still leaves a checkpoint
+        stopped = self.stop and self.update < args.total_timesteps // (args.num_envs * args.num_steps)
+        saved = args.save_model and self.update > 0 and self.update % args.checkpoint_interval == 0
+        if stopped and not saved:
             self.checkpoint()  # an interrupted run can always be resumed
         eval_stats = {}
         if self.args.eval_episodes > 0 and not stopped:
             eval_stats = evaluate(policy, self.args, self.run_dir, device, self.args.eval_episodes)
             self.write(eval_stats, {})
-        args, t = self.args, self.tracker
+        t = self.tracker
         summary = {
             "run_dir": self.run_dir, "env_id": args.env_id, "seed": args.seed,
             "global_step": self.global_step, "total_timesteps": args.total_timesteps, "updates": self.update,

@@ -327,3 +327,27 @@ def test_a_sigterm_while_the_summary_is_written_does_not_kill_the_run(module, tm
     assert isinstance(run_main(module, argv + ["--run-name", "s"]), dict)
     assert handlers and all(h is not before and callable(h) and h is not signal.SIG_DFL for h in handlers)
     assert signal.getsignal(signal.SIGTERM) is before  # put back when the run is over
+
+
+def test_a_stop_before_the_first_update_leaves_a_checkpoint(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(pc.Run, "say_optimal", lambda run: setattr(run, "stop", True))  # the end of Run()
+    summary = run_main(pc, SMALL + ["--run-name", "c", "--save-model"])
+    assert summary["interrupted"] is True and summary["updates"] == 0
+    assert (tmp_path / "runs" / "c" / "checkpoint.pt").is_file()
+
+
+def test_a_stop_in_the_last_update_leaves_a_finished_run(tmp_path, monkeypatch):
+    """Ctrl-C or run_grid's SIGTERM during the last update: every update was done, so the run is
+    finished (evaluated, not 'interrupted', which would have it resumed for nothing)."""
+    monkeypatch.chdir(tmp_path)
+    real_log = pc.Run.log
+
+    def log(run, global_step, update, num_updates, metrics):
+        if update == num_updates:
+            run.stop = True
+        return real_log(run, global_step, update, num_updates, metrics)
+
+    monkeypatch.setattr(pc.Run, "log", log)
+    summary = run_main(pc, SMALL + ["--run-name", "c", "--eval-episodes", "2"])
+    assert summary["interrupted"] is False and summary["updates"] == 2 and summary["eval/episodes"] == 2
