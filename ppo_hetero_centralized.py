@@ -538,7 +538,10 @@ def train(args):  # args arrive resolved (resolve_args): the preset and the setu
 
     obs, pos, starts = [], [], []
     for k in range(2):
-        o, info = envs[k].reset(seed=[args.seed + 10000 * (k * N + i) for i in range(N)])
+        seeds = [args.seed + 10000 * (k * N + i) for i in range(N)]
+        if args.resume:  # the first launch's seeds would replay its games' spawns
+            seeds = np.random.SeedSequence([args.seed, update, k]).generate_state(N).tolist()
+        o, info = envs[k].reset(seed=seeds)
         obs.append(o)
         pos.append(np.stack([info["x"], info["y"]], axis=1))
         starts.append(np.ones(N, bool))  # the next step is an episode's first
@@ -667,7 +670,8 @@ def train(args):  # args arrive resolved (resolve_args): the preset and the setu
         if args.save_model and update % args.checkpoint_interval == 0:
             save_checkpoint(run_dir, checkpoint_state(args, update, global_step, saved))
 
-    stopped = stop_flag.stop  # the handlers stay until the summary is out: a late SIGTERM must not kill it
+    stopped = stop_flag.stop and not done_training()  # a stop in the last update stops nothing
+    # the handlers stay until the summary is out: a late SIGTERM must not kill it
     for e in envs:
         e.close()
     if args.save_model or stopped:

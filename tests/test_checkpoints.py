@@ -1,6 +1,7 @@
 """Checkpoints hold only tensors, numbers, strings, lists and dicts: they load with
 torch.load(weights_only=True), so a checkpoint passed around runs no code when loaded. One
 that holds anything else (an older script's pickled numpy arrays) is refused in one line."""
+import os
 import signal
 
 import numpy as np
@@ -351,3 +352,49 @@ def test_a_stop_in_the_last_update_leaves_a_finished_run(tmp_path, monkeypatch):
     monkeypatch.setattr(pc.Run, "log", log)
     summary = run_main(pc, SMALL + ["--run-name", "c", "--eval-episodes", "2"])
     assert summary["interrupted"] is False and summary["updates"] == 2 and summary["eval/episodes"] == 2
+
+
+def test_a_hetero_stop_in_the_last_update_leaves_a_finished_run(tmp_path, monkeypatch):
+    """As above for the ViZDoom script, whose budget is episodes or steps: a SIGTERM during the
+    update that ends the budget leaves a finished run, not one to resume for nothing."""
+    monkeypatch.chdir(tmp_path)
+    real_log = ph.RunLogger.log
+
+    def log(logger, global_step, update, metrics):
+        os.kill(os.getpid(), signal.SIGTERM)  # the script's own handler sets its stop flag
+        return real_log(logger, global_step, update, metrics)
+
+    monkeypatch.setattr(ph.RunLogger, "log", log)
+    argv = HETERO + ["--map-dir", str(tmp_path / "maps")]
+    last = run_main(ph, argv + ["--run-name", "last"])  # 16 steps: one update
+    assert last["interrupted"] is False and last["updates"] == 1
+    first = run_main(ph, argv + ["--run-name", "first", "--total-timesteps", "32"])  # one update of two
+    assert first["interrupted"] is True and first["updates"] == 1
+
+
+def test_a_resumed_hetero_run_gives_its_games_new_seeds(tmp_path, monkeypatch):
+    """The games are seeded once, when the run starts: a resume that seeded them as the first launch
+    did would replay that launch's spawns (--spawn dense draws them in the game) all over again."""
+    import shutil
+
+    monkeypatch.chdir(tmp_path)
+    seeds = []
+    real_reset = ph.MyWayHome.reset
+
+    def reset(env, *, seed=None, options=None):
+        if seed is not None:
+            seeds[-1].append(int(seed))
+        return real_reset(env, seed=seed, options=options)
+
+    monkeypatch.setattr(ph.MyWayHome, "reset", reset)
+    argv = HETERO + ["--map-dir", str(tmp_path / "maps"), "--spawn", "dense", "--obs-norm-init-steps", "0"]
+    seeds.append([])
+    assert isinstance(run_main(ph, argv + ["--run-name", "d", "--save-model"]), dict)
+    shutil.copytree("runs/d", "runs/e")  # the same checkpoint twice
+    for run in ("d", "e"):
+        seeds.append([])
+        more = ["--resume", f"runs/{run}/checkpoint.pt", "--total-timesteps", "32"]
+        assert isinstance(run_main(ph, argv + more), dict)
+    first, resumed, again = seeds
+    assert len(first) == len(resumed) == 4 and not set(first) & set(resumed), seeds
+    assert resumed == again  # and a resume is still reproducible
