@@ -531,8 +531,9 @@ def parametric_beta(t, F, K, A, B):
 
 
 def ngu_betas(beta, num_envs, smoothness):
-    """One fixed beta per env from the Eq. 4.7 curve with F = num_envs; the last env gets 0."""
-    betas = parametric_beta(np.arange(num_envs), num_envs, beta, beta / 100.0, smoothness)
+    """One fixed beta per env, env i's at t = i + 1 on the Eq. 4.7 curve with F = num_envs (as the
+    thesis's code); the last env gets 0."""
+    betas = parametric_beta(np.arange(1, num_envs + 1), num_envs, beta, beta / 100.0, smoothness)
     betas[-1] = 0.0
     return betas.astype(np.float32)
 

@@ -257,11 +257,12 @@ class EpisodicScale:
         return factor
 
 
-def im_step(module, optimizer, loss, max_grad_norm):
-    """One gradient step of an IM network with its own optimiser and gradient clipping."""
+def im_step(networks, optimizer, loss, max_grad_norm):
+    """One step of IM networks with their optimiser, each one's gradient clipped apart (the thesis's code)."""
     optimizer.zero_grad()
     loss.backward()
-    nn.utils.clip_grad_norm_(module.parameters(), max_grad_norm)
+    for network in networks:
+        nn.utils.clip_grad_norm_(network.parameters(), max_grad_norm)
     optimizer.step()
     return loss.item()
 
@@ -316,7 +317,8 @@ def dynamics_update(dynamics, optimizer, args, obs, next_obs, actions):
     """One step on forward_coef * forward L2 + inverse_coef * inverse CE (RIDE's 10 and 0.1)."""
     forward_loss, inverse_loss = dynamics.losses(obs, next_obs, actions)
     loss = args.forward_coef * forward_loss + args.inverse_coef * inverse_loss
-    return {"losses/im_loss": im_step(dynamics, optimizer, loss, args.im_max_grad_norm),
+    networks = [dynamics.phi, dynamics.forward_model, dynamics.inverse_model]
+    return {"losses/im_loss": im_step(networks, optimizer, loss, args.im_max_grad_norm),
             "losses/forward_loss": forward_loss.item(), "losses/inverse_loss": inverse_loss.item()}
 
 

@@ -266,11 +266,12 @@ class EpisodicScale:
         return factor
 
 
-def im_step(module, optimizer, loss, max_grad_norm):
-    """One gradient step of an IM network with its own optimiser and gradient clipping."""
+def im_step(networks, optimizer, loss, max_grad_norm):
+    """One step of IM networks with their optimiser, each one's gradient clipped apart (the thesis's code)."""
     optimizer.zero_grad()
     loss.backward()
-    nn.utils.clip_grad_norm_(module.parameters(), max_grad_norm)
+    for network in networks:
+        nn.utils.clip_grad_norm_(network.parameters(), max_grad_norm)
     optimizer.step()
     return loss.item()
 
@@ -325,7 +326,8 @@ def dynamics_update(dynamics, optimizer, args, obs, next_obs, actions):
     """One step on forward_coef * forward L2 + inverse_coef * inverse CE (RIDE's 10 and 0.1)."""
     forward_loss, inverse_loss = dynamics.losses(obs, next_obs, actions)
     loss = args.forward_coef * forward_loss + args.inverse_coef * inverse_loss
-    return {"losses/im_loss": im_step(dynamics, optimizer, loss, args.im_max_grad_norm),
+    networks = [dynamics.phi, dynamics.forward_model, dynamics.inverse_model]
+    return {"losses/im_loss": im_step(networks, optimizer, loss, args.im_max_grad_norm),
             "losses/forward_loss": forward_loss.item(), "losses/inverse_loss": inverse_loss.item()}
 
 
@@ -334,9 +336,8 @@ def dynamics_update(dynamics, optimizer, args, obs, next_obs, actions):
 
 # Intrinsic motivation: RIDE ---------------------------------------------------------------------
 def ride_bonus(dynamics, obs, next_obs, actions):
-    """RIDE: r_int = ||phi(s') - phi(s)||_2 (Eq. 4.3), the embedding's change; the loop multiplies
-    it by the episodic factor (default ep: 1/sqrt(N_ep(s')), Eq. 4.4). actions: unused (ICM's
-    icm_bonus needs them; the two share one signature)."""
+    """RIDE: r_int = ||phi(s') - phi(s)||_2 (Eq. 4.3), the embedding's change; the loop multiplies it by
+    the episodic factor (default ep: 1/sqrt(N_ep(s')), Eq. 4.4). actions: unused (icm_bonus's signature)."""
     phi, phi_next = dynamics.phi(obs), dynamics.phi(next_obs)
     return torch.linalg.vector_norm(phi_next - phi, dim=1)
 
@@ -679,8 +680,9 @@ def parametric_beta(t, F, K, A, B):
 
 
 def ngu_betas(beta, num_envs, smoothness):
-    """One fixed beta per env from the Eq. 4.7 curve with F = num_envs; the last env gets 0."""
-    betas = parametric_beta(np.arange(num_envs), num_envs, beta, beta / 100.0, smoothness)
+    """One fixed beta per env, env i's at t = i + 1 on the Eq. 4.7 curve with F = num_envs (as the
+    thesis's code); the last env gets 0."""
+    betas = parametric_beta(np.arange(1, num_envs + 1), num_envs, beta, beta / 100.0, smoothness)
     betas[-1] = 0.0
     return betas.astype(np.float32)
 

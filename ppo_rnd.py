@@ -266,11 +266,12 @@ class EpisodicScale:
         return factor
 
 
-def im_step(module, optimizer, loss, max_grad_norm):
-    """One gradient step of an IM network with its own optimiser and gradient clipping."""
+def im_step(networks, optimizer, loss, max_grad_norm):
+    """One step of IM networks with their optimiser, each one's gradient clipped apart (the thesis's code)."""
     optimizer.zero_grad()
     loss.backward()
-    nn.utils.clip_grad_norm_(module.parameters(), max_grad_norm)
+    for network in networks:
+        nn.utils.clip_grad_norm_(network.parameters(), max_grad_norm)
     optimizer.step()
     return loss.item()
 
@@ -490,7 +491,7 @@ def train(args):
         stats = ppo_update(agent, optimizer, args, b, device)
         for _ in range(args.im_epochs):  # RND: the predictor learns the target on this rollout's s'
             rnd_loss = rnd(next_obs_t).mean()  # the bonus is the predictor's error: its mean is the loss
-            im_stats = {"losses/rnd_loss": im_step(rnd.predictor, rnd_optimizer, rnd_loss,
+            im_stats = {"losses/rnd_loss": im_step([rnd.predictor], rnd_optimizer, rnd_loss,
                                                    args.im_max_grad_norm)}
 
         # Logging ------------------------------------------------------------------------------
@@ -655,8 +656,9 @@ def parametric_beta(t, F, K, A, B):
 
 
 def ngu_betas(beta, num_envs, smoothness):
-    """One fixed beta per env from the Eq. 4.7 curve with F = num_envs; the last env gets 0."""
-    betas = parametric_beta(np.arange(num_envs), num_envs, beta, beta / 100.0, smoothness)
+    """One fixed beta per env, env i's at t = i + 1 on the Eq. 4.7 curve with F = num_envs (as the
+    thesis's code); the last env gets 0."""
+    betas = parametric_beta(np.arange(1, num_envs + 1), num_envs, beta, beta / 100.0, smoothness)
     betas[-1] = 0.0
     return betas.astype(np.float32)
 

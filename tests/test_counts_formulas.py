@@ -47,8 +47,10 @@ def test_parametric_beta_curve(frac, rel):
 
 
 def test_ngu_betas_one_per_env_last_is_zero():
+    """Env i at t = i + 1 of F = N, as the thesis's code (yvalue_richard_curve's (timestep + 1) / max_steps):
+    the curve's first value, beta_0 = 0.993 beta, is no env's."""
     got = pc.ngu_betas(0.1, 4, 0.5)
-    assert got / 0.1 == pytest.approx([0.993, 0.952, 0.699, 0.0], abs=5e-4)
+    assert got / 0.1 == pytest.approx([0.952, 0.699, 0.088, 0.0], abs=5e-4)
 
 
 def test_adaptive_beta_whole_history():

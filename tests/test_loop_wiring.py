@@ -330,7 +330,7 @@ def test_beta_is_applied_per_env_and_per_step(module, schedule, monkeypatch, tmp
     for u, (c, g) in enumerate(zip(spy.combine, spy.gae)):
         if schedule == "ngu":  # env i keeps its own beta; the last env's is 0 (the exploiting one)
             betas = module.ngu_betas(beta, N, args.beta_decay_smoothness)
-            assert betas[-1] == 0 and betas[0] == pytest.approx(beta, rel=0.01)
+            assert betas[-1] == 0 and betas[0] == pytest.approx(0.699 * beta, rel=0.01)  # Eq. 4.7 at t = 1 of F = N = 2
             expected = np.repeat(betas[None, :], T, 0)
             extra = spy.updates[u]["extra"].numpy().reshape(T, N)
             assert extra == pytest.approx(np.repeat(betas[None, :] / beta, T, 0))

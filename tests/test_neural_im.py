@@ -121,7 +121,7 @@ def test_rnd_predictor_learns_and_target_stays_fixed():
     target_before = [p.clone() for p in rnd.target.parameters()]
     obs = torch.randint(0, 10, (64,) + OBS_SHAPE).float()
     # the loop's update: one step of the predictor on the rollout's mean error
-    losses = [prnd.im_step(rnd.predictor, optimizer, rnd(obs).mean(), 0.5) for _ in range(201)]
+    losses = [prnd.im_step([rnd.predictor], optimizer, rnd(obs).mean(), 0.5) for _ in range(201)]
     assert losses[-1] < 0.2 * losses[0]
     assert all(torch.equal(a, b) for a, b in zip(target_before, rnd.target.parameters()))
     assert not any(p.requires_grad for p in rnd.target.parameters())
@@ -200,6 +200,35 @@ def test_forward_and_inverse_losses_by_hand(module):
     stats = module.dynamics_update(dynamics, optimizer, args, obs, nxt, acts)  # the losses before the step
     assert stats["losses/forward_loss"] == pytest.approx(forward)
     assert stats["losses/im_loss"] == pytest.approx(10.0 * forward + 0.1 * inverse, rel=1e-5)
+
+
+@pytest.mark.parametrize("module", [pride, picm])
+def test_each_im_network_has_its_gradient_clipped_on_its_own(module, monkeypatch):
+    """The thesis's code clips phi, the forward and the inverse model each to 0.5; one clip over the
+    three would shrink every network's step whenever the others' gradients are large."""
+    torch.manual_seed(0)
+    dynamics = module.Dynamics(OBS_SHAPE, 7, "lightweight")
+    obs = torch.randint(0, 10, (32,) + OBS_SHAPE).float()
+    nxt = torch.randint(0, 10, (32,) + OBS_SHAPE).float()
+    acts = torch.randint(0, 7, (32,))
+    parts = {"phi": dynamics.phi, "forward": dynamics.forward_model, "inverse": dynamics.inverse_model}
+    seen = {}
+
+    def step():  # what the optimiser is handed: each part's gradient norm
+        seen.update({k: float(nn.utils.get_total_norm([p.grad for p in m.parameters()])) for k, m in parts.items()})
+
+    optimizer = torch.optim.SGD(dynamics.parameters(), lr=0.0)
+    monkeypatch.setattr(optimizer, "step", step)
+    args = module.Args()
+    module.dynamics_update(dynamics, optimizer, args, obs, nxt, acts)
+    dynamics.zero_grad()
+    f_loss, i_loss = dynamics.losses(obs, nxt, acts)
+    (args.forward_coef * f_loss + args.inverse_coef * i_loss).backward()
+    raw = {k: float(nn.utils.get_total_norm([p.grad for p in m.parameters()])) for k, m in parts.items()}
+    assert math.sqrt(sum(v * v for v in raw.values())) > args.im_max_grad_norm  # a joint clip would act
+    assert min(raw.values()) < args.im_max_grad_norm  # and this part would be shrunk by it
+    for k in parts:
+        assert seen[k] == pytest.approx(min(raw[k], args.im_max_grad_norm), rel=1e-4), (k, raw, seen)
 
 
 @pytest.mark.parametrize("im_network", ["default", "lightweight"])
