@@ -560,6 +560,8 @@ def check_common_args(args):
         for name in names:  # None: the option is unset
             if getattr(args, name) is not None and not ok(getattr(args, name)):
                 raise ConfigError(f"--{name.replace('_', '-')} {what}, got {getattr(args, name)}")
+    if args.activation != "relu" and args.network == "default":  # the conv network's activations are fixed
+        raise ConfigError("--activation needs --network lightweight (it sets the MLPs' activation)")
     batch_size = args.num_envs * args.num_steps
     if batch_size % args.num_minibatches != 0:
         raise ConfigError(f"num_envs * num_steps = {batch_size} is not divisible by "

@@ -521,6 +521,8 @@ def train(args):
 # ===== Appendix (skip on first reading): checks, envs, running statistics, checkpoints, signals, logging
 def check_args(args):
     check_common_args(args)
+    if args.count_key != "view" and args.episodic_scaling == "none":  # N_ep is the only count here
+        raise ConfigError("--count-key needs --episodic-scaling ep or first (it keys the episodic count)")
     for name in ("im_learning_rate", "im_max_grad_norm"):
         if not getattr(args, name) > 0:
             raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
@@ -722,6 +724,8 @@ def check_common_args(args):
         for name in names:  # None: the option is unset
             if getattr(args, name) is not None and not ok(getattr(args, name)):
                 raise ConfigError(f"--{name.replace('_', '-')} {what}, got {getattr(args, name)}")
+    if args.activation != "relu" and args.network == "default":  # the conv network's activations are fixed
+        raise ConfigError("--activation needs --network lightweight (it sets the MLPs' activation)")
     batch_size = args.num_envs * args.num_steps
     if batch_size % args.num_minibatches != 0:
         raise ConfigError(f"num_envs * num_steps = {batch_size} is not divisible by "

@@ -566,6 +566,8 @@ def check_args(args):
         raise ConfigError(f"--bc-batch-size {args.bc_batch_size} is larger than --buffer-size "
                           f"{args.buffer_size}")
     parse_ratio(args.bc_ratio)
+    if args.bc_ratio != type(args)().bc_ratio and args.bc_schedule != "ratio":
+        raise ConfigError("--bc-ratio needs --bc-schedule ratio (the episode schedule does not read it)")
 
 
 class BCSchedule:
@@ -828,6 +830,8 @@ def check_common_args(args):
         for name in names:  # None: the option is unset
             if getattr(args, name) is not None and not ok(getattr(args, name)):
                 raise ConfigError(f"--{name.replace('_', '-')} {what}, got {getattr(args, name)}")
+    if args.activation != "relu" and args.network == "default":  # the conv network's activations are fixed
+        raise ConfigError("--activation needs --network lightweight (it sets the MLPs' activation)")
     batch_size = args.num_envs * args.num_steps
     if batch_size % args.num_minibatches != 0:
         raise ConfigError(f"num_envs * num_steps = {batch_size} is not divisible by "

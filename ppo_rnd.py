@@ -516,12 +516,11 @@ def train(args):
 # ===== Appendix (skip on first reading): checks, envs, beta schedules, running stats, checkpoints, logging
 def check_args(args):
     check_common_args(args)
-    if args.beta_decay_smoothness <= 0:
-        raise ConfigError(f"--beta-decay-smoothness must be positive, got {args.beta_decay_smoothness}")
-    if args.adaptive_window < 0:
-        raise ConfigError(f"--adaptive-window must not be negative, got {args.adaptive_window}")
-    if args.beta_schedule == "ngu" and args.num_envs < 2:
-        raise ConfigError("--beta-schedule ngu needs at least 2 envs (one per beta)")
+    if args.count_key != "view" and args.episodic_scaling == "none":  # N_ep is the only count here
+        raise ConfigError("--count-key needs --episodic-scaling ep or first (it keys the episodic count)")
+    if args.obs_norm_init_steps != type(args)().obs_norm_init_steps and not args.rnd_obs_norm:
+        raise ConfigError("--obs-norm-init-steps needs --rnd-obs-norm (they initialise its statistics)")
+    check_beta_args(args)
     for name in ("im_learning_rate", "im_max_grad_norm"):
         if not getattr(args, name) > 0:
             raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
@@ -629,6 +628,21 @@ def _info_of_env(info, i):
 # [shared:beta] ------------------------------------------------------------------------------
 # Identical in ppo_counts, ppo_rnd and ppo_ride (the scripts of the thesis's Table 4.2): beta_t
 # under --beta-schedule (Sec. 4.2.1) and the combined reward r_t (Eq. 2.25).
+def check_beta_args(args):
+    """The --beta-schedule options: bad values, and those the chosen schedule would silently ignore."""
+    if args.beta_decay_smoothness <= 0:
+        raise ConfigError(f"--beta-decay-smoothness must be positive, got {args.beta_decay_smoothness}")
+    if args.adaptive_window < 0:
+        raise ConfigError(f"--adaptive-window must not be negative, got {args.adaptive_window}")
+    if args.beta_schedule == "ngu" and args.num_envs < 2:
+        raise ConfigError("--beta-schedule ngu needs at least 2 envs (one per beta)")
+    default, schedule = type(args)(), args.beta_schedule
+    if args.adaptive_window != default.adaptive_window and schedule != "adaptive":
+        raise ConfigError("--adaptive-window needs --beta-schedule adaptive (no other schedule reads it)")
+    if args.beta_decay_smoothness != default.beta_decay_smoothness and schedule in ("static", "adaptive"):
+        raise ConfigError("--beta-decay-smoothness needs --beta-schedule parametric or ngu (Eq. 4.7's B)")
+
+
 def rollout_beta(args, adaptive, env_betas, r_int, step0):
     """beta_t of every (step, env) of a (T, N) rollout under --beta-schedule."""
     T, N = r_int.shape
@@ -800,6 +814,8 @@ def check_common_args(args):
         for name in names:  # None: the option is unset
             if getattr(args, name) is not None and not ok(getattr(args, name)):
                 raise ConfigError(f"--{name.replace('_', '-')} {what}, got {getattr(args, name)}")
+    if args.activation != "relu" and args.network == "default":  # the conv network's activations are fixed
+        raise ConfigError("--activation needs --network lightweight (it sets the MLPs' activation)")
     batch_size = args.num_envs * args.num_steps
     if batch_size % args.num_minibatches != 0:
         raise ConfigError(f"num_envs * num_steps = {batch_size} is not divisible by "

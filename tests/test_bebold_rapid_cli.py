@@ -26,6 +26,9 @@ SMALL = ["--env", "MiniGrid-Empty-5x5-v0", "--num-envs", "4", "--num-steps", "32
     (pr, ["--bc-updates-per-episode", "0"], "--bc-updates-per-episode must be positive"),
     (pr, ["--buffer-size", "100", "--bc-batch-size", "256"], "--bc-batch-size 256 is larger than --buffer-size"),
     (pr, ["--bc-ratio", "4:²"], "--bc-ratio must look like 4:1"),
+    # options the run would silently ignore
+    (pr, ["--bc-ratio", "4:1"], "--bc-ratio needs --bc-schedule ratio"),
+    (pb, ["--network", "default", "--activation", "tanh"], "--activation needs --network lightweight"),
 ])
 def test_bad_input_is_one_line_before_any_work(module, argv, message, capsys, monkeypatch):
     assert_one_line_error(module, argv, message, capsys, monkeypatch)

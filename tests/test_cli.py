@@ -33,6 +33,10 @@ def run_main(argv):
     (["--gamma", "1.5"], "--gamma must be in [0, 1]"),
     (["--learning-rate", "0"], "--learning-rate must be positive"),
     (["--adaptive-window", "-1"], "--adaptive-window must not be negative"),
+    # options the run would silently ignore
+    (["--adaptive-window", "1000"], "--adaptive-window needs --beta-schedule adaptive"),
+    (["--beta-decay-smoothness", "1.0", "--beta-schedule", "adaptive"], "--beta-decay-smoothness needs"),
+    (["--activation", "tanh"], "--activation needs --network lightweight"),
     (["--resume", "/nonexistent/checkpoint.pt"], "no checkpoint file"),
 ])
 def test_bad_input_is_one_line_before_any_work(argv, message, capsys, monkeypatch):

@@ -23,6 +23,13 @@ MODULES = [prnd, pride, picm]
     (pride, ["--adaptive-raw-bonus"], "--adaptive-raw-bonus needs --beta-schedule adaptive"),
     (picm, ["--inverse-coef", "-0.1"], "--inverse-coef must not be negative"),
     (picm, ["--beta", "-1"], "--beta must not be negative"),
+    # options the run would silently ignore
+    (prnd, ["--no-rnd-obs-norm", "--obs-norm-init-steps", "10"], "--obs-norm-init-steps needs --rnd-obs-norm"),
+    (prnd, ["--count-key", "grid"], "--count-key needs --episodic-scaling ep or first"),
+    (picm, ["--count-key", "grid", "--episodic-scaling", "none"], "--count-key needs --episodic-scaling"),
+    (pride, ["--count-key", "grid", "--episodic-scaling", "none"], "--count-key needs --episodic-scaling"),
+    (pride, ["--beta-decay-smoothness", "2"], "--beta-decay-smoothness needs --beta-schedule parametric or ngu"),
+    (prnd, ["--adaptive-window", "5", "--beta-schedule", "ngu"], "--adaptive-window needs --beta-schedule adaptive"),
 ])
 def test_bad_input_is_one_line_before_any_work(module, argv, message, capsys, monkeypatch):
     assert_one_line_error(module, argv, message, capsys, monkeypatch)
