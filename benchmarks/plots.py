@@ -4,7 +4,8 @@
     python benchmarks/plots.py heatmaps runs/some_run --out results/plots
 
 curves: one figure per env id of the grid; per experiment, the mean over seeds of the
-100-episode mean extrinsic return against frames, with the min-max band over seeds, and the
+100-episode mean extrinsic return against frames, with a band of one standard deviation over
+seeds either side (the thesis reports mean and standard deviation, lines 1533 and 1758), and the
 optimal return (black) and 95% of it (brown) as horizontal lines. Seeds are put on a common
 frame axis; a run stopped early (at the optimal return) is drawn up to where it stopped, and past
 that point the mean and band are of the seeds still running (so the mean can step down there).
@@ -38,6 +39,12 @@ def load_curve(run_dir):
             frames.append(m["global_step"])
             returns.append(r)
     return np.asarray(frames, dtype=np.float64), np.asarray(returns, dtype=np.float64)
+
+
+def band(ys):
+    """Per frame, over seeds (rows; NaN where a seed has stopped): mean, mean - std, mean + std."""
+    mean, std = np.nanmean(ys, 0), np.nanstd(ys, 0)
+    return mean, mean - std, mean + std
 
 
 def on_common_axis(curves, points=200):
@@ -81,7 +88,7 @@ def curves(grid_path, workdir=".", out="."):
             x, ys = on_common_axis(data)
             with warnings.catch_warnings():  # columns past every run's end are all-NaN
                 warnings.simplefilter("ignore", RuntimeWarning)
-                mean, lo, hi = np.nanmean(ys, 0), np.nanmin(ys, 0), np.nanmax(ys, 0)
+                mean, lo, hi = band(ys)
             line, = ax.plot(x / 1e6, mean, label=f"{exp['label']} ({len(data)} seeds)")
             ax.fill_between(x / 1e6, lo, hi, color=line.get_color(), alpha=0.2)
             drawn = True

@@ -343,6 +343,8 @@ def test_curves_and_heatmaps_are_written(tmp_path):
     assert frames[0] == 1000 and returns[-1] == 1.0  # the NaN row before any episode is dropped
     x, ys = plots.on_common_axis([(np.array([0.0, 10.0]), np.array([0.0, 1.0])), (np.array([0.0, 5.0]), np.array([0.0, 1.0]))], 11)
     assert ys[0, 5] == pytest.approx(0.5) and np.isnan(ys[1, 6])  # a shorter run ends, it is not extended
+    mean, lo, hi = plots.band(np.array([[0.0, 1.0], [2.0, np.nan], [4.0, np.nan]]))  # the thesis's mean +- std
+    assert mean.tolist() == [2.0, 1.0] and lo[0] == pytest.approx(2 - np.sqrt(8 / 3)) and hi[1] == 1.0
     np.save(tmp_path / "visits_agent0.npy", np.arange(30 * 26).reshape(30, 26))
     np.save(tmp_path / "not_a_map.npy", np.arange(5))
     png = plots.heatmaps(str(tmp_path), str(tmp_path / "maps"))
