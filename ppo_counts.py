@@ -21,6 +21,8 @@ x 128 steps, 4 epochs, minibatch 256, lr 1e-4, gamma 0.99, lambda 0.95, clip 0.2
 norm 0.5. Where this file differs from the thesis and its code (the why in docs/counts.md):
 - c1 (Eq. 2.22) is 0.25 on (V - V_target)^2 (CleanRL's 0.5 x 1/2 MSE), not 0.5 (``--vf-coef 0.5``);
 - counts are updated at every step, not once per rollout;
+- the actor head starts at gain 0.01 (CleanRL's), not 1; under ngu the network gets beta_i / beta, not beta_i;
+- Eq. 4.8's H is each env's own mean (the text's G^i); that code divides by one H pooled over the envs;
 - r is not divided by (1 + beta) (``--divide-by-one-plus-beta`` does, as that code).
 
 Usage:  python ppo_counts.py --env MiniGrid-MultiRoom-N7-S4-v0 --episodic-scaling ep

@@ -18,9 +18,9 @@ steps on the whole rollout with their own Adam. One value head, one GAE (Eq. 2.1
 here measured it; RIDE's are in docs/ride.md).
 
 PPO defaults are ppo_counts.py's. Where this file differs from the thesis and its code (the why in
-docs/icm.md, docs/ride.md): c1 (Eq. 2.22) is 0.25, not 0.5; the embedding's input is scaled to
-[0, 1], with PyTorch's default init; r is not divided by (1 + beta), as Eq. 2.25. The thesis's ch.
-4 runs (benchmarks/grids/) pass --im-thesis-nets --vf-coef 0.5.
+docs/icm.md, docs/ride.md): c1 (Eq. 2.22) is 0.25, not 0.5; the actor head starts at gain 0.01, not
+1; the embedding's input is scaled to [0, 1], with PyTorch's default init; r is not divided by (1 +
+beta), as Eq. 2.25. The thesis's ch. 4 runs (benchmarks/grids/) pass --im-thesis-nets --vf-coef 0.5.
 
 Usage:  python ppo_icm.py --env MiniGrid-MultiRoom-N7-S4-v0 --episodic-scaling first
 Docs:   docs/icm.md. The appendix: checks, envs, running statistics, checkpoints, signals, logging.

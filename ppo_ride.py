@@ -16,7 +16,7 @@ dynamics take --im-epochs steps on the whole rollout with their own Adam. One va
 
 PPO defaults are ppo_counts.py's. Where this file differs from the thesis and its code (the why in
 docs/ride.md):
-- c1 (Eq. 2.22) is 0.25, not 0.5 (``--vf-coef 0.5``), as in ppo_counts.py;
+- c1 (Eq. 2.22) 0.25, not 0.5 (``--vf-coef 0.5``), the actor head's init, ngu's input and H, as ppo_counts.py;
 - the embedding's input is scaled to [0, 1], with PyTorch's default init (``--im-thesis-nets``: raw
   codes and orthogonal init, as that code);
 - r is not divided by (1 + beta) (``--divide-by-one-plus-beta`` does, as that code).

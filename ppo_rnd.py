@@ -17,7 +17,7 @@ the whole rollout with its own Adam. One value head, one GAE (Eq. 2.18).
 
 PPO defaults are ppo_counts.py's. Where this file differs from the thesis and its code (the why in
 docs/rnd.md):
-- c1 (Eq. 2.22) is 0.25, not 0.5 (``--vf-coef 0.5``), as in ppo_counts.py;
+- c1 (Eq. 2.22) 0.25, not 0.5 (``--vf-coef 0.5``), the actor head's init, ngu's input and H, as ppo_counts.py;
 - Eqs. 3.7 and 3.6 are on by default; its ch. 4 runs use raw bonuses;
 - the target and predictor keep PyTorch's default init (``--im-thesis-nets``: orthogonal, as that code).
 The bonus is the mean squared error over the D features, as that code (the thesis's text, RIDE
@@ -66,7 +66,7 @@ class Args:
     im_learning_rate: float = 1e-4  # learning rate of the IM networks' own Adam
     im_max_grad_norm: float = 0.5  # gradient-norm clip of the IM networks
     im_epochs: int = 1  # IM gradient steps per rollout, each on the whole rollout as one batch
-    im_thesis_nets: bool = False  # IM nets as the thesis's code: unscaled codes in, orthogonal init (docs)
+    im_thesis_nets: bool = False  # IM nets as the thesis's code: orthogonal init (raw codes without Eq. 3.7)
     rnd_obs_norm: bool = True  # standardise RND's input by running mean/std, clipped to [-5, 5] (Eq. 3.7)
     obs_norm_init_steps: int = 128  # random steps per env that initialise those statistics (0: none)
     int_reward_norm: bool = True  # divide r_int by the running std of the intrinsic return (Eq. 3.6)
