@@ -398,3 +398,19 @@ def test_a_resumed_hetero_run_gives_its_games_new_seeds(tmp_path, monkeypatch):
     first, resumed, again = seeds
     assert len(first) == len(resumed) == 4 and not set(first) & set(resumed), seeds
     assert resumed == again  # and a resume is still reproducible
+
+
+def test_a_checkpoint_carries_the_cuda_rng_where_there_is_one(tmp_path, monkeypatch):
+    """On a GPU the actions are sampled with CUDA's generator: a resume that did not restore it
+    would sample other actions than the uninterrupted run (CUDA faked here: no GPU on this machine)."""
+    monkeypatch.chdir(tmp_path)
+    restored = []
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    monkeypatch.setattr(torch.cuda, "get_rng_state_all", lambda: [torch.tensor([7, 8, 9], dtype=torch.uint8)])
+    monkeypatch.setattr(torch.cuda, "set_rng_state_all", restored.append)
+    assert isinstance(run_main(pc, SMALL + ["--run-name", "c", "--save-model", "--no-cuda"]), dict)
+    assert [t.tolist() for t in pc.load_checkpoint("runs/c/checkpoint.pt")["rng"]["cuda"]] == [[7, 8, 9]]
+    more = ["--resume", "runs/c/checkpoint.pt", "--total-timesteps", "256", "--no-cuda"]
+    assert isinstance(run_main(pc, SMALL + more), dict)
+    assert len(restored) == 1 and [t.tolist() for t in restored[0]] == [[7, 8, 9]]
