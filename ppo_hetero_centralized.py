@@ -522,6 +522,8 @@ def train(args):  # args arrive resolved (resolve_args): the preset and the setu
     rnd = (RNDCuriosity(args.curiosity, args.rnd_features, args.learning_rate)
            if curious and args.curiosity_type == "rnd" else None)
     int_norm = [IntrinsicReturnNorm(N, args.gamma) for _ in AGENTS]
+    if args.curiosity == "centralized":  # one sigma (Eq. 3.6) for both agents' returns, as the thesis's code
+        int_norm[1].rms = int_norm[0].rms
     trackers = [AgentTracker(games=N) for _ in AGENTS]  # an episode: an agent's N games (thesis)
     maps = FigureMaps()  # visits, value differences (Fig. 3.1b), advantage dominance (Fig. 3.17)
 

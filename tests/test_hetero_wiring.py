@@ -263,3 +263,31 @@ def test_the_figure_maps_put_each_value_and_advantage_on_the_cell_of_s_t(monkeyp
     assert [k for k, _ in seen] == [0, 1] * U
     for n, (k, cells) in enumerate(seen):
         assert (cells == run.field(2, n // 2)).all()  # field 2: the cell before the step, s_t's
+
+
+@pytest.mark.parametrize("config, shared", [("CC_CC_sh_action_filter", True), ("IC_IC", False)])
+def test_centralized_curiosity_divides_both_agents_bonuses_by_one_sigma(config, shared, monkeypatch, tmp_path):
+    """Eq. 3.6 with centralized curiosity, as the thesis's code (one reward_rms for count_c): one
+    running std of the intrinsic returns of both agents, updated by the skilled agent's rollout and
+    then the non-skilled one's, each divided by it as it stands then. Independent curiosity: one each."""
+    raw = []
+    real_call = ph.IntrinsicReturnNorm.__call__
+
+    def call(norm, r_int):
+        raw.append(np.array(r_int, dtype=np.float64))
+        return real_call(norm, r_int)
+
+    monkeypatch.setattr(ph.IntrinsicReturnNorm, "__call__", call)
+    run = Run(monkeypatch, tmp_path, config=config)
+    gamma = run.args.gamma
+    G, returns = [np.zeros(N), np.zeros(N)], [[], []]
+    for u in range(U):
+        for k in range(2):
+            r = raw[2 * u + k]
+            for t in range(T):
+                G[k] = gamma * G[k] + r[t]
+                returns[k].append(G[k].copy())
+            pooled = returns[0] + returns[1] if shared else returns[k]
+            sigma = np.sqrt(np.var(np.concatenate(pooled)) + 1e-8)
+            trained = run.batches[u][k]["b"]["r_int"]
+            assert trained == pytest.approx(r / sigma, rel=1e-3), (config, u, k)
