@@ -1132,10 +1132,10 @@ def resolve_args(args):
         args.num_envs_per_agent = 3 if args.setup == 3 else 1
     for name in ("num_envs_per_agent", "num_steps", "update_epochs", "max_episode_steps", "frame_skip",
                  "total_episodes", "learning_rate", "adam_eps", "progress_interval", "checkpoint_interval",
-                 "rnd_features", "map_interval"):
+                 "rnd_features", "map_interval", "max_grad_norm"):  # a clip at 0 would zero every gradient
         if getattr(args, name) <= 0:
             raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    for name in ("beta", "ent_coef", "clip_coef", "max_grad_norm", "obs_norm_init_steps", "torch_threads"):
+    for name in ("beta", "ent_coef", "clip_coef", "obs_norm_init_steps", "torch_threads"):
         if getattr(args, name) < 0:
             raise ConfigError(f"--{name.replace('_', '-')} must not be negative, got {getattr(args, name)}")
     for name in ("gamma", "gae_lambda"):

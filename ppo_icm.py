@@ -685,8 +685,8 @@ OPTIMAL_RETURNS = {  # median return of an optimal policy over levels (thesis Se
 }
 POSITIVE = ("num_envs", "num_steps", "num_minibatches", "update_epochs", "total_timesteps",
             "checkpoint_interval", "learning_rate", "adam_eps", "progress_interval", "target_kl",
-            "optimal_return")
-NOT_NEGATIVE = ("ent_coef", "vf_coef", "clip_coef", "max_grad_norm", "beta", "eval_episodes", "torch_threads")
+            "optimal_return", "max_grad_norm")  # a clip at 0 would zero every gradient
+NOT_NEGATIVE = ("ent_coef", "vf_coef", "clip_coef", "beta", "eval_episodes", "torch_threads")
 RUN_OPTIONS = ("total_timesteps", "resume", "run_name", "exp_name", "save_model", "checkpoint_interval",
                "progress_interval", "eval_episodes", "capture_video", "track", "wandb_project_name",
                "wandb_entity", "torch_threads", "cuda", "torch_deterministic")  # what a --resume may change

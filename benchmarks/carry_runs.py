@@ -92,7 +92,8 @@ def unpack(folder, workdir):
         sys.exit(f"carry_runs: no archives in {folder}")
     for archive in archives:  # all checked before any is unpacked
         with tarfile.open(archive) as tar:
-            bad = [m.name for m in tar.getmembers() if not m.name.startswith("runs/")]
+            bad = [m.name for m in tar.getmembers()  # runs/../x would climb out of runs/
+                   if not m.name.startswith("runs/") or ".." in m.name.split("/")]
         if bad:
             sys.exit(f"carry_runs: {archive} holds files outside runs/ ({bad[0]}); nothing unpacked")
     kept = 0

@@ -32,6 +32,9 @@ def run_main(argv):
     (["--ent-coef", "-1"], "--ent-coef must not be negative"),
     (["--gamma", "1.5"], "--gamma must be in [0, 1]"),
     (["--learning-rate", "0"], "--learning-rate must be positive"),
+    (["--max-grad-norm", "0"], "--max-grad-norm must be positive"),  # 0 would zero every gradient
+    (["--beta-schedule", "ngu", "--num-envs", "1", "--num-minibatches", "1"], "ngu needs at least 2 envs"),
+    (["--beta-decay-smoothness", "0", "--beta-schedule", "parametric"], "--beta-decay-smoothness must be positive"),
     (["--adaptive-window", "-1"], "--adaptive-window must not be negative"),
     # options the run would silently ignore
     (["--adaptive-window", "1000"], "--adaptive-window needs --beta-schedule adaptive"),

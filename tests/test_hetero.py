@@ -267,6 +267,7 @@ def test_setup_defaults():
 @pytest.mark.parametrize("argv, message", [
     (["--beta", "-1"], "--beta must not be negative"),
     (["--num-steps", "0"], "--num-steps must be positive"),
+    (["--max-grad-norm", "0"], "--max-grad-norm must be positive"),  # 0 would zero every gradient
     (["--tree-filter", "True", "--curiosity", "independent"], "--tree-filter needs --curiosity centralized"),
     (["--curiosity-type", "rnd", "--tree-filter", "False"], "--curiosity-input state-action needs --curiosity-type counts"),
     (["--gamma", "1.5"], "--gamma must be in [0, 1]"),
