@@ -414,3 +414,50 @@ def test_a_checkpoint_carries_the_cuda_rng_where_there_is_one(tmp_path, monkeypa
     more = ["--resume", "runs/c/checkpoint.pt", "--total-timesteps", "256", "--no-cuda"]
     assert isinstance(run_main(pc, SMALL + more), dict)
     assert len(restored) == 1 and [t.tolist() for t in restored[0]] == [[7, 8, 9]]
+
+
+LEARNED = {  # what each script's checkpoint must hold, and a resume put back: everything the run learned
+    pc: {"agent", "optimizer", "counts", "adaptive"},
+    pb: {"agent", "optimizer", "counts"},
+    pr: {"agent", "optimizer", "bc_optimizer", "counts", "buffer", "bc_schedule", "totals"},
+    prnd: {"agent", "optimizer", "rnd", "rnd_optimizer", "obs_rms", "return_norm", "adaptive"},
+    pride: {"agent", "optimizer", "dynamics", "im_optimizer", "return_norm", "adaptive"},
+    picm: {"agent", "optimizer", "dynamics", "im_optimizer", "return_norm"},
+}
+
+
+def same(a, b):
+    """Equal as saved state: tensors and arrays by value, containers item by item."""
+    if isinstance(a, (torch.Tensor, np.ndarray)) or isinstance(b, (torch.Tensor, np.ndarray)):
+        a, b = (x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x) for x in (a, b))
+        return a.shape == b.shape and np.array_equal(a, b)
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(same(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(same(x, y) for x, y in zip(a, b))
+    return a == b
+
+
+@pytest.mark.parametrize("module", [pc, pb, pr, prnd, pride, picm], ids=lambda m: m.__name__)
+def test_a_resume_puts_back_everything_the_run_learned(module, tmp_path, monkeypatch):
+    """The networks, their optimizers and every count, buffer and statistic: a resume that dropped
+    one would go on training from scratch in that part while its logs read as one run."""
+    import copy
+
+    monkeypatch.chdir(tmp_path)
+    path = checkpoint_of(module, tmp_path)
+    ckpt = module.load_checkpoint(path)
+    assert LEARNED[module] <= set(ckpt), LEARNED[module] - set(ckpt)
+    restored = {}
+    real_init = module.Run.__init__
+
+    def init(run, args, run_dir, ckpt_, **state):
+        real_init(run, args, run_dir, ckpt_, **state)
+        restored.update({k: copy.deepcopy(v.state_dict() if hasattr(v, "state_dict") else v) for k, v in state.items()})
+        run.stop = True  # the state as the resume put it back, before any update changes it
+
+    monkeypatch.setattr(module.Run, "__init__", init)
+    argv = SMALL + EXTRA[module] + ["--resume", str(path), "--total-timesteps", "256"]
+    assert isinstance(run_main(module, argv), dict)
+    for name in LEARNED[module]:
+        assert same(restored[name], ckpt[name]), name
