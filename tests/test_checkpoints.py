@@ -461,3 +461,32 @@ def test_a_resume_puts_back_everything_the_run_learned(module, tmp_path, monkeyp
     assert isinstance(run_main(module, argv), dict)
     for name in LEARNED[module]:
         assert same(restored[name], ckpt[name]), name
+
+
+def test_the_summary_reports_the_trackers_frames_to_optimal_and_to_95(tmp_path, monkeypatch):
+    """The headline figures of Tables 4.2-4.5 travel from the tracker to summary.json under their
+    own names (the shared run block; one script stands for its six copies)."""
+    monkeypatch.chdir(tmp_path)
+    real_add = pc.OptimalTracker.add
+
+    def add(tracker, ret, length, global_step):
+        real_add(tracker, ret, length, global_step)
+        tracker.frames_to_95, tracker.frames_to_optimal = 95, 100  # as if reached, distinct values
+
+    monkeypatch.setattr(pc.OptimalTracker, "add", add)
+    summary = run_main(pc, SMALL + ["--env", "MiniGrid-Empty-5x5-v0", "--run-name", "s"])
+    assert summary["episodes"] > 0
+    assert (summary["frames_to_optimal"], summary["frames_to_95_optimal"]) == (100, 95)
+
+
+@pytest.mark.parametrize("module", [pc, pb, pr, prnd, pride, picm], ids=lambda m: m.__name__)
+def test_anneal_lr_decays_the_learning_rate_linearly_in_every_script(module, tmp_path, monkeypatch):
+    """--anneal-lr: update u of U runs at lr (1 - (u - 1) / U), as CleanRL's ppo.py."""
+    import json
+
+    monkeypatch.chdir(tmp_path)
+    argv = SMALL + EXTRA[module] + ["--run-name", "lr", "--anneal-lr", "--learning-rate", "0.001"]
+    assert isinstance(run_main(module, argv), dict)
+    rows = [json.loads(line) for line in open(tmp_path / "runs" / "lr" / "metrics.jsonl")]
+    U = len(rows)
+    assert U == 2 and [r["charts/learning_rate"] for r in rows] == pytest.approx([0.001 * (1 - u / U) for u in range(U)])
