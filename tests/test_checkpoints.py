@@ -490,3 +490,34 @@ def test_anneal_lr_decays_the_learning_rate_linearly_in_every_script(module, tmp
     rows = [json.loads(line) for line in open(tmp_path / "runs" / "lr" / "metrics.jsonl")]
     U = len(rows)
     assert U == 2 and [r["charts/learning_rate"] for r in rows] == pytest.approx([0.001 * (1 - u / U) for u in range(U)])
+
+
+@pytest.mark.parametrize("module", [pb, pr], ids=lambda m: m.__name__)
+def test_evaluation_plays_new_levels_not_the_k_training_ones(module):
+    """--num-levels K (Fig. 5.10): the final evaluation measures generalisation, on levels never trained on."""
+    args = module.Args(num_levels=3, seed=5)
+    assert module.eval_args(args).num_levels == 0 and args.num_levels == 3
+    assert {k: v for k, v in vars(module.eval_args(args)).items() if k != "num_levels"} == \
+        {k: v for k, v in vars(args).items() if k != "num_levels"}
+
+
+@pytest.mark.parametrize("module", [pc, prnd, pride], ids=lambda m: m.__name__)
+def test_an_ngu_run_is_evaluated_with_its_exploiting_beta_0(module, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    inputs, evaluating = [], []
+    real_forward, real_evaluate = module.Agent.forward, module.evaluate
+
+    def forward(agent, obs, extra=None):
+        if evaluating:
+            inputs.append(extra.clone())
+        return real_forward(agent, obs, extra)
+
+    def evaluate(*a, **k):
+        evaluating.append(True)
+        return real_evaluate(*a, **k)
+
+    monkeypatch.setattr(module.Agent, "forward", forward)
+    monkeypatch.setattr(module, "evaluate", evaluate)
+    argv = SMALL + EXTRA[module] + ["--run-name", "e", "--beta-schedule", "ngu", "--eval-episodes", "2"]
+    assert run_main(module, argv)["eval/episodes"] == 2
+    assert inputs and all(x.shape[1] == 1 and (x == 0).all() for x in inputs)
