@@ -33,6 +33,13 @@ def tiny_grid(tmp_path, budget=256, extra=()):
     ])
 
 
+def test_a_failed_run_makes_the_runner_fail(tmp_path, capsys):
+    """A SLURM task or a CI job sees the exit status: a run that crashed must not read as done."""
+    grid = tiny_grid(tmp_path, extra=["--num-steps", "0"])  # both runs stop at their argument check
+    assert run_grid.main([grid, "--workers", "1", "--workdir", str(tmp_path)]) == 1
+    assert "0 of 2 runs done; failed:" in capsys.readouterr().out
+
+
 def test_runner_runs_a_grid_and_skips_finished_runs(tmp_path, capsys):
     grid = tiny_grid(tmp_path)
     assert run_grid.main([grid, "--workers", "2", "--workdir", str(tmp_path)]) == 0
@@ -221,6 +228,13 @@ def test_slurm_script(tmp_path, capsys):
     assert '--index "$SLURM_ARRAY_TASK_ID"' in script and "--budget-scale 0.5" in script
     assert "--stop-at-optimal" in script
     assert subprocess.run(["bash", "-n"], input=script, text=True).returncode == 0  # valid bash
+    # a filtered array: each task must expand the same filtered list, or task i runs another run
+    assert run_grid.main([grid, "--slurm", "--dry-run", "--workdir", str(tmp_path), "--only", "BeBold", "RND_1st",
+                          "--envs", "MiniGrid-KeyCorridorS4R3-v0", "--seeds", "2", "3", "--max-timesteps", "1000"]) == 0
+    script = capsys.readouterr().out
+    assert "#SBATCH --array=0-1\n" in script  # BeBold on KS4R3, seeds 2 and 3
+    for part in ("--only BeBold RND_1st", "--envs MiniGrid-KeyCorridorS4R3-v0", "--seeds 2 3", "--max-timesteps 1000"):
+        assert part in script, part
 
 
 def test_an_array_task_runs_exactly_its_run(tmp_path):
