@@ -407,13 +407,18 @@ def test_a_checkpoint_carries_the_cuda_rng_where_there_is_one(tmp_path, monkeypa
     restored = []
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
     monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
-    monkeypatch.setattr(torch.cuda, "get_rng_state_all", lambda: [torch.tensor([7, 8, 9], dtype=torch.uint8)])
+    states = [torch.tensor([7, 8, 9], dtype=torch.uint8)]
+    monkeypatch.setattr(torch.cuda, "get_rng_state_all", lambda: states)
     monkeypatch.setattr(torch.cuda, "set_rng_state_all", restored.append)
     assert isinstance(run_main(pc, SMALL + ["--run-name", "c", "--save-model", "--no-cuda"]), dict)
     assert [t.tolist() for t in pc.load_checkpoint("runs/c/checkpoint.pt")["rng"]["cuda"]] == [[7, 8, 9]]
     more = ["--resume", "runs/c/checkpoint.pt", "--total-timesteps", "256", "--no-cuda"]
     assert isinstance(run_main(pc, SMALL + more), dict)
     assert len(restored) == 1 and [t.tolist() for t in restored[0]] == [[7, 8, 9]]
+    states.append(torch.tensor([1, 2], dtype=torch.uint8))  # written on two GPUs, resumed on one
+    assert isinstance(run_main(pc, SMALL + ["--run-name", "g", "--save-model", "--no-cuda"]), dict)
+    assert isinstance(run_main(pc, SMALL + ["--resume", "runs/g/checkpoint.pt", "--total-timesteps", "256", "--no-cuda"]), dict)
+    assert [t.tolist() for t in restored[-1]] == [[7, 8, 9]]
 
 
 LEARNED = {  # what each script's checkpoint must hold, and a resume put back: everything the run learned

@@ -180,6 +180,34 @@ def test_track_with_wandb_offline(tmp_path, monkeypatch):
     assert any(p.name.startswith("offline-run") for p in wandb_dir.iterdir())
 
 
+def test_track_logs_every_metrics_row_to_wandb_at_its_step(tmp_path, monkeypatch):
+    """What wandb receives: each metrics.jsonl row (and its timing) at the row's global_step, and
+    the summary's numbers; a resumed run goes on in the same wandb run (its id, resume="allow")."""
+    import wandb
+
+    monkeypatch.chdir(tmp_path)
+    logged, inits = [], []
+
+    class FakeRun:
+        summary = {}
+
+        def log(self, row, step):
+            logged.append((step, row))
+
+        def finish(self):
+            pass
+
+    monkeypatch.setattr(wandb, "init", lambda **kw: inits.append(kw) or FakeRun())
+    run_main(SMALL + ["--run-name", "w", "--track", "--save-model"])
+    rows = read_jsonl(tmp_path / "runs" / "w" / "metrics.jsonl")
+    assert [step for step, _ in logged] == [r["global_step"] for r in rows]
+    for (_, got), row in zip(logged, rows):
+        assert {k: v for k, v in row.items() if k != "global_step"}.items() <= got.items() and "charts/SPS" in got
+    assert FakeRun.summary["global_step"] == 512
+    run_main(SMALL + ["--resume", "runs/w/checkpoint.pt", "--total-timesteps", "640", "--track"])
+    assert inits[0]["resume"] == inits[1]["resume"] == "allow" and inits[0]["id"] == inits[1]["id"] == "w"
+
+
 def test_capture_video_records_env_0(tmp_path, monkeypatch):
     import moviepy  # noqa: F401  (pinned in requirements.txt: this test must run, not skip)
     monkeypatch.chdir(tmp_path)
