@@ -526,3 +526,25 @@ def test_an_ngu_run_is_evaluated_with_its_exploiting_beta_0(module, tmp_path, mo
     argv = SMALL + EXTRA[module] + ["--run-name", "e", "--beta-schedule", "ngu", "--eval-episodes", "2"]
     assert run_main(module, argv)["eval/episodes"] == 2
     assert inputs and all(x.shape[1] == 1 and (x == 0).all() for x in inputs)
+
+
+@pytest.mark.parametrize("module", [pc, pb, pr, prnd, pride, picm], ids=lambda m: m.__name__)
+def test_a_resume_and_the_evaluation_play_levels_apart_from_the_first_launchs(module, tmp_path, monkeypatch):
+    """The envs are seeded once per launch: a resume seeded as the first launch would replay its
+    levels, and an evaluation seeded as training would measure on training's first levels."""
+    monkeypatch.chdir(tmp_path)
+    calls = []
+    real = module.env_seeds
+
+    def env_seeds(seed, num_envs, offset=0):
+        calls.append((seed, offset))
+        return real(seed, num_envs, offset)
+
+    monkeypatch.setattr(module, "env_seeds", env_seeds)
+    path = checkpoint_of(module, tmp_path)  # 2 updates
+    first = list(calls)
+    calls.clear()
+    argv = SMALL + EXTRA[module] + ["--resume", str(path), "--total-timesteps", "256", "--eval-episodes", "2"]
+    assert isinstance(run_main(module, argv), dict)
+    assert first[-1] == (1, 0) and (1, 7919 * 2) in calls, (first, calls)  # training: seed 1, new levels
+    assert (1 + 1_000_000, 0) in calls  # evaluation
