@@ -281,7 +281,17 @@ def test_table_cells_reached_only_95_and_never(tmp_path):
         {"label": "partial", "script": "ppo_counts.py", "flags": [], "envs": {env: 1_000_000}, "seeds": [1, 2, 3]},
         {"label": "missing", "script": "ppo_counts.py", "flags": [], "envs": {env: 1_000_000}, "seeds": [1]},
         {"label": "running", "script": "ppo_counts.py", "flags": [], "envs": {env: 1_000_000}, "seeds": [1, 2, 3]},
+        {"label": "stopped", "script": "ppo_counts.py", "flags": [], "envs": {env: 1_000_000}, "seeds": [1]},
+        {"label": "budgets", "script": "ppo_counts.py", "flags": [], "envs": {env: 1_000_000}, "seeds": [1, 2]},
     ], "hand")
+    # interrupted after it reached the optimal return (no run_grid marker): a result, not unfinished
+    run = fake_run(tmp_path, "hand", "stopped", env, 1, 800_000, 600_000)
+    summary = json.loads((run / "summary.json").read_text())
+    (run / "summary.json").write_text(json.dumps({**summary, "interrupted": True, "global_step": 810_000}))
+    for seed, budget in ((1, 1_000_000), (2, 2_000_000)):  # never reached, under two budgets: the larger
+        run = fake_run(tmp_path, "hand", "budgets", env, seed, None, None)
+        summary = json.loads((run / "summary.json").read_text())
+        (run / "summary.json").write_text(json.dumps({**summary, "total_timesteps": budget}))
     fake_run(tmp_path, "hand", "reached", env, 1, 500_000, 400_000)
     fake_run(tmp_path, "hand", "reached", env, 2, 700_000, 500_000)
     fake_run(tmp_path, "hand", "only95", env, 1, None, 800_000)
@@ -299,7 +309,8 @@ def test_table_cells_reached_only_95_and_never(tmp_path):
     _, envs, rows = tables.build(grid, str(tmp_path), thesis_path=str(tmp_path / "none.json"))
     cells = {label: c[env][0] for label, c, _ in rows}
     assert cells == {"reached": "0.60 (0.45)", "only95": "> 1 (0.70) [1/2 reached]", "never": "> 1", "partial": "0.30 (0.20) [1/3 seeds]",
-                     "missing": "-", "running": "> 1 (0.35) [1/2 reached] [1 unfinished]"}
+                     "missing": "-", "running": "> 1 (0.35) [1/2 reached] [1 unfinished]", "stopped": "0.80 (0.60)",
+                     "budgets": "> 2"}
     md = tables.markdown(*tables.build(grid, str(tmp_path), thesis_path=str(tmp_path / "none.json")))
     assert md.splitlines()[0] == "| experiment | MN7S4 |" and "| reached | 0.60 (0.45) |" in md
     csv_rows = tables.csv_text(*tables.build(grid, str(tmp_path))).splitlines()
