@@ -918,8 +918,8 @@ class Run:
             random.setstate(ckpt["rng"]["python"])
             np.random.set_state(ckpt["rng"]["numpy"])
             torch.set_rng_state(ckpt["rng"]["torch"])
-            if "cuda" in ckpt["rng"] and torch.cuda.is_available():  # a GPU run samples its actions there
-                torch.cuda.set_rng_state_all(ckpt["rng"]["cuda"][:torch.cuda.device_count()])
+            if "cuda" in ckpt["rng"] and args.cuda and torch.cuda.is_available():  # a GPU run samples there
+                torch.cuda.set_rng_state(ckpt["rng"]["cuda"])
         self.files = {}
         for name in ("metrics", "timing"):
             path = os.path.join(run_dir, name + ".jsonl")
@@ -988,8 +988,8 @@ class Run:
         state = {name: obj.state_dict() if hasattr(obj, "state_dict") else obj
                  for name, obj in self.state.items()}
         rng = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
-        if torch.cuda.is_available():
-            rng["cuda"] = torch.cuda.get_rng_state_all()
+        if torch.cuda.is_initialized():  # only a run on the GPU: a CPU run must not wake (or need) one
+            rng["cuda"] = torch.cuda.get_rng_state()
         save_checkpoint(os.path.join(self.run_dir, "checkpoint.pt"), {
             "args": vars(self.args), "global_step": self.global_step, "update": self.update, **state,
             "tracker": self.tracker.state_dict(), "rng": rng})

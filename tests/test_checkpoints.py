@@ -402,23 +402,29 @@ def test_a_resumed_hetero_run_gives_its_games_new_seeds(tmp_path, monkeypatch):
 
 def test_a_checkpoint_carries_the_cuda_rng_where_there_is_one(tmp_path, monkeypatch):
     """On a GPU the actions are sampled with CUDA's generator: a resume that did not restore it
-    would sample other actions than the uninterrupted run (CUDA faked here: no GPU on this machine)."""
+    would sample other actions than the uninterrupted run. A CPU run neither saves nor touches it
+    (a busy or exclusive GPU must not fail it). CUDA faked here: no GPU on this machine."""
     monkeypatch.chdir(tmp_path)
-    restored = []
+    restored, on_gpu = [], []
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
-    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
-    states = [torch.tensor([7, 8, 9], dtype=torch.uint8)]
-    monkeypatch.setattr(torch.cuda, "get_rng_state_all", lambda: states)
-    monkeypatch.setattr(torch.cuda, "set_rng_state_all", restored.append)
-    assert isinstance(run_main(pc, SMALL + ["--run-name", "c", "--save-model", "--no-cuda"]), dict)
-    assert [t.tolist() for t in pc.load_checkpoint("runs/c/checkpoint.pt")["rng"]["cuda"]] == [[7, 8, 9]]
-    more = ["--resume", "runs/c/checkpoint.pt", "--total-timesteps", "256", "--no-cuda"]
+    monkeypatch.setattr(torch.cuda, "is_initialized", lambda: bool(on_gpu))
+
+    def get_rng_state():
+        assert on_gpu, "a CPU run read CUDA's RNG"
+        return torch.tensor([7, 8, 9], dtype=torch.uint8)
+
+    monkeypatch.setattr(torch.cuda, "get_rng_state", get_rng_state)
+    monkeypatch.setattr(torch.cuda, "set_rng_state", restored.append)
+    assert isinstance(run_main(pc, SMALL + ["--run-name", "cpu", "--save-model", "--no-cuda"]), dict)
+    assert "cuda" not in pc.load_checkpoint("runs/cpu/checkpoint.pt")["rng"]
+    on_gpu.append(True)  # as if the run had used the GPU (it runs on the CPU: seeded_device faked)
+    real_device = pc.seeded_device
+    monkeypatch.setattr(pc, "seeded_device", lambda args: (real_device(args), torch.device("cpu"))[1])
+    assert isinstance(run_main(pc, SMALL + ["--run-name", "c", "--save-model"]), dict)
+    assert pc.load_checkpoint("runs/c/checkpoint.pt")["rng"]["cuda"].tolist() == [7, 8, 9]
+    more = ["--resume", "runs/c/checkpoint.pt", "--total-timesteps", "256"]
     assert isinstance(run_main(pc, SMALL + more), dict)
-    assert len(restored) == 1 and [t.tolist() for t in restored[0]] == [[7, 8, 9]]
-    states.append(torch.tensor([1, 2], dtype=torch.uint8))  # written on two GPUs, resumed on one
-    assert isinstance(run_main(pc, SMALL + ["--run-name", "g", "--save-model", "--no-cuda"]), dict)
-    assert isinstance(run_main(pc, SMALL + ["--resume", "runs/g/checkpoint.pt", "--total-timesteps", "256", "--no-cuda"]), dict)
-    assert [t.tolist() for t in restored[-1]] == [[7, 8, 9]]
+    assert len(restored) == 1 and restored[0].tolist() == [7, 8, 9]
 
 
 LEARNED = {  # what each script's checkpoint must hold, and a resume put back: everything the run learned
@@ -443,6 +449,13 @@ def same(a, b):
     return a == b
 
 
+LEARNING = {  # flags under which every part in LEARNED changes in two updates (the defaults leave some fixed)
+    pc: ["--beta-schedule", "adaptive"], pb: [], pr: ["--bc-schedule", "ratio", "--bc-ratio", "3:1", "--total-timesteps", "640"],
+    prnd: ["--beta-schedule", "adaptive"], pride: ["--beta-schedule", "adaptive", "--int-reward-norm"],
+    picm: ["--int-reward-norm"],
+}
+
+
 @pytest.mark.parametrize("module", [pc, pb, pr, prnd, pride, picm], ids=lambda m: m.__name__)
 def test_a_resume_puts_back_everything_the_run_learned(module, tmp_path, monkeypatch):
     """The networks, their optimizers and every count, buffer and statistic: a resume that dropped
@@ -450,21 +463,23 @@ def test_a_resume_puts_back_everything_the_run_learned(module, tmp_path, monkeyp
     import copy
 
     monkeypatch.chdir(tmp_path)
-    path = checkpoint_of(module, tmp_path)
-    ckpt = module.load_checkpoint(path)
-    assert LEARNED[module] <= set(ckpt), LEARNED[module] - set(ckpt)
-    restored = {}
+    seen = []  # each launch's parts as Run holds them once it is built (after a resume's restore)
     real_init = module.Run.__init__
 
     def init(run, args, run_dir, ckpt_, **state):
         real_init(run, args, run_dir, ckpt_, **state)
-        restored.update({k: copy.deepcopy(v.state_dict() if hasattr(v, "state_dict") else v) for k, v in state.items()})
-        run.stop = True  # the state as the resume put it back, before any update changes it
+        seen.append({k: copy.deepcopy(v.state_dict() if hasattr(v, "state_dict") else v) for k, v in state.items()})
+        run.stop = run.stop or ckpt_ is not None  # a resume: stop before any update changes them
 
     monkeypatch.setattr(module.Run, "__init__", init)
-    argv = SMALL + EXTRA[module] + ["--resume", str(path), "--total-timesteps", "256"]
-    assert isinstance(run_main(module, argv), dict)
+    argv = SMALL + EXTRA[module] + LEARNING[module]
+    assert isinstance(run_main(module, argv + ["--run-name", "c", "--save-model"]), dict)
+    ckpt = module.load_checkpoint("runs/c/checkpoint.pt")
+    assert LEARNED[module] <= set(ckpt), LEARNED[module] - set(ckpt)
+    assert isinstance(run_main(module, argv + ["--resume", "runs/c/checkpoint.pt", "--total-timesteps", "256"]), dict)
+    fresh, restored = seen
     for name in LEARNED[module]:
+        assert not same(fresh[name], ckpt[name]), f"{name} did not change in training: the test cannot see it"
         assert same(restored[name], ckpt[name]), name
 
 

@@ -1,5 +1,6 @@
 """benchmarks/: the grid runner (local, resume, stop at optimal, SLURM script), the table
 builder on hand-made run folders, and the plots."""
+import io
 import json
 import os
 import shutil
@@ -632,11 +633,14 @@ def test_carry_runs_keeps_the_checkpoints_of_unfinished_runs_only(tmp_path):
     assert out.returncode == 0 and "1 runs unpacked" in out.stdout and "2 kept" in out.stdout, out.stdout  # the same: kept
     assert (new / going.relative_to(old) / "metrics.jsonl").read_text().count("\n") == 2
     assert (new / done.relative_to(old) / "metrics.jsonl").read_bytes() == (done / "metrics.jsonl").read_bytes()
-    for name in ("ppo_counts.py", "runs/../ppo_counts.py", "/tmp/runs/x"):  # a path that climbs out too
+    for name in ("ppo_counts.py", "runs/../ppo_counts.py", "/runs/x"):  # paths that climb out or are absolute
         bad = tmp_path / "bad"
         bad.mkdir(exist_ok=True)
         with tarfile.open(bad / "x.tar.gz", "w:gz") as tar:
-            tar.add(done / "config.json", arcname=name)
+            data = (done / "config.json").read_bytes()
+            member = tarfile.TarInfo(name)  # by hand: tar.add would strip a leading /
+            member.size = len(data)
+            tar.addfile(member, io.BytesIO(data))
         out = run("unpack", str(bad), "--workdir", str(tmp_path / "x"))
         assert out.returncode != 0 and "outside runs/" in out.stderr and not (tmp_path / "x").exists(), name
     assert run("pack", str(carry), "--workdir", str(tmp_path / "x")).returncode != 0  # no runs: an error
