@@ -521,8 +521,6 @@ def train(args):
 # ===== Appendix (skip on first reading): checks, envs, running statistics, checkpoints, signals, logging
 def check_args(args):
     check_common_args(args)
-    if args.count_key != "view" and args.episodic_scaling == "none":  # N_ep is the only count here
-        raise ConfigError("--count-key needs --episodic-scaling ep or first (it keys the episodic count)")
     for name in ("im_learning_rate", "im_max_grad_norm"):
         if not getattr(args, name) > 0:
             raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
@@ -531,6 +529,8 @@ def check_args(args):
     for name in ("forward_coef", "inverse_coef"):
         if getattr(args, name) < 0:
             raise ConfigError(f"--{name.replace('_', '-')} must not be negative, got {getattr(args, name)}")
+    if args.count_key != "view" and args.episodic_scaling == "none":  # N_ep is the only count here
+        raise ConfigError("--count-key needs --episodic-scaling ep or first (it keys the episodic count)")
 
 
 # [shared:make_env] --------------------------------------------------------------------------

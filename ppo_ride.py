@@ -551,8 +551,6 @@ def train(args):
 # ===== Appendix (skip on first reading): checks, envs, beta schedules, running stats, checkpoints, logging
 def check_args(args):
     check_common_args(args)
-    if args.count_key != "view" and args.episodic_scaling == "none":  # N_ep is the only count here
-        raise ConfigError("--count-key needs --episodic-scaling ep or first (it keys the episodic count)")
     check_beta_args(args)
     if args.adaptive_raw_bonus and args.beta_schedule != "adaptive":
         raise ConfigError("--adaptive-raw-bonus needs --beta-schedule adaptive (it sets what that averages)")
@@ -564,6 +562,8 @@ def check_args(args):
     for name in ("forward_coef", "inverse_coef"):
         if getattr(args, name) < 0:
             raise ConfigError(f"--{name.replace('_', '-')} must not be negative, got {getattr(args, name)}")
+    if args.count_key != "view" and args.episodic_scaling == "none":  # N_ep is the only count here
+        raise ConfigError("--count-key needs --episodic-scaling ep or first (it keys the episodic count)")
 
 
 # [shared:make_env] --------------------------------------------------------------------------

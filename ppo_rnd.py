@@ -516,10 +516,6 @@ def train(args):
 # ===== Appendix (skip on first reading): checks, envs, beta schedules, running stats, checkpoints, logging
 def check_args(args):
     check_common_args(args)
-    if args.count_key != "view" and args.episodic_scaling == "none":  # N_ep is the only count here
-        raise ConfigError("--count-key needs --episodic-scaling ep or first (it keys the episodic count)")
-    if args.obs_norm_init_steps != type(args)().obs_norm_init_steps and not args.rnd_obs_norm:
-        raise ConfigError("--obs-norm-init-steps needs --rnd-obs-norm (they initialise its statistics)")
     check_beta_args(args)
     for name in ("im_learning_rate", "im_max_grad_norm"):
         if not getattr(args, name) > 0:
@@ -528,6 +524,10 @@ def check_args(args):
         raise ConfigError(f"--im-epochs must be positive, got {args.im_epochs}")
     if args.obs_norm_init_steps < 0:
         raise ConfigError(f"--obs-norm-init-steps must not be negative, got {args.obs_norm_init_steps}")
+    if args.count_key != "view" and args.episodic_scaling == "none":  # N_ep is the only count here
+        raise ConfigError("--count-key needs --episodic-scaling ep or first (it keys the episodic count)")
+    if args.obs_norm_init_steps != type(args)().obs_norm_init_steps and not args.rnd_obs_norm:
+        raise ConfigError("--obs-norm-init-steps needs --rnd-obs-norm (they initialise its statistics)")
 
 
 def init_obs_stats(obs_rms, args, run_dir):
