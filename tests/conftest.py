@@ -22,7 +22,11 @@ def run_main(module, argv):
 
 
 def assert_one_line_error(module, argv, message, capsys, monkeypatch):
-    """Bad input: exit 2 with one line on stderr that says `message`, and no env built."""
+    """Bad input: exit 2 with one line on stderr that says `message`, and no env built. In a
+    scratch folder: input that is wrongly accepted starts a run, which must not land in the repo's runs/."""
+    import tempfile
+
+    monkeypatch.chdir(tempfile.mkdtemp())
     built = []
     monkeypatch.setattr(module, "make_envs", lambda *a, **k: built.append(1))
     assert run_main(module, argv) == 2
