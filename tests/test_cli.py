@@ -201,8 +201,9 @@ def test_track_logs_every_metrics_row_to_wandb_at_its_step(tmp_path, monkeypatch
     run_main(SMALL + ["--run-name", "w", "--track", "--save-model"])
     rows = read_jsonl(tmp_path / "runs" / "w" / "metrics.jsonl")
     assert [step for step, _ in logged] == [r["global_step"] for r in rows]
-    for (_, got), row in zip(logged, rows):
-        assert {k: v for k, v in row.items() if k != "global_step"}.items() <= got.items() and "charts/SPS" in got
+    for (_, got), row in zip(logged, rows):  # NaN (no episode ended yet) equals NaN here
+        assert "charts/SPS" in got and all(k in got and (got[k] == v or v != v and got[k] != got[k])
+                                           for k, v in row.items() if k != "global_step")
     assert FakeRun.summary["global_step"] == 512
     run_main(SMALL + ["--resume", "runs/w/checkpoint.pt", "--total-timesteps", "640", "--track"])
     assert inits[0]["resume"] == inits[1]["resume"] == "allow" and inits[0]["id"] == inits[1]["id"] == "w"
