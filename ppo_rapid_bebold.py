@@ -19,7 +19,7 @@ holds a BC batch; xi, off-policy updates per PPO update, is logged (Table 5.1).
 Where it differs from the thesis and RAPID's code (the why in docs/rapid_bebold.md): the PPO of
 ppo_bebold.py (16 x 128 steps, 16 minibatches of 128, lr 3e-4, c1 0.25); the episodes of a rollout
 are ranked and cloned after its PPO update, not mid-rollout; BC has its own Adam (those codes step
-PPO's), with their lr 1e-4 and no clip (--anneal-lr leaves it). The thesis's ch. 5 PPO (Sec. 5.3.2):
+PPO's), with their lr 1e-4 and no clip (--anneal-lr leaves it). Ch. 5's PPO (Sec. 5.3.2; tanh: its code):
 --num-envs 1 --num-steps 128 --num-minibatches 4 --learning-rate 1e-4 --activation tanh --vf-coef 0.5
 
 Usage:  python ppo_rapid_bebold.py --env MiniGrid-MultiRoom-N7-S8-v0
@@ -60,7 +60,7 @@ class Args:
     # Self-imitation (RAPID)
     w0: float = 1.0  # weight of S_ext, the episode's extrinsic return (Eq. 5.1)
     w1: float = 0.1  # weight of S_local, distinct observations / episode length (Eq. 5.1)
-    w2: float = 0.001  # weight of S_global, the mean 1/sqrt(N(o)) under the buffer's counts (Eq. 5.1)
+    w2: float = 0.001  # weight of S_global, the mean 1/sqrt(N(o)) over every episode added (Eq. 5.1)
     buffer_size: int = 10_000  # transitions kept in the ranking buffer
     bc_batch_size: int = 256  # transitions per behaviour-cloning step (uniform, with replacement)
     bc_schedule: Literal["episode", "ratio"] = "episode"  # one off-policy update per episode, or --bc-ratio
@@ -530,7 +530,7 @@ def train(args):
             "charts/intrinsic_reward": float(r_int_buf.mean()),
             "charts/extrinsic_reward": float(r_ext_buf.mean()),
             "charts/beta": args.beta,
-            "charts/unique_states": len(bonus.counts) if bonus is not None else 0,
+            "charts/unique_states": len(bonus.counts) if bonus is not None else float("nan"),  # none counted
             **discounted.metrics(),
             **stats,
             "losses/explained_variance": explained_variance(values_buf.reshape(-1), returns.reshape(-1)),
@@ -543,7 +543,7 @@ def train(args):
         })
     envs.close()
 
-    unique_states = len(bonus.counts) if bonus is not None else 0
+    unique_states = len(bonus.counts) if bonus is not None else None
     return run.finish(lambda obs: agent(obs)[0], device, unique_states=unique_states, buffer_size=len(buffer),
                       xi=totals["offpolicy"] / max(run.update, 1), parameters=network_parameters(agent))
 
@@ -566,8 +566,12 @@ def check_args(args):
         raise ConfigError(f"--bc-batch-size {args.bc_batch_size} is larger than --buffer-size "
                           f"{args.buffer_size}")
     parse_ratio(args.bc_ratio)
-    if args.bc_ratio != type(args)().bc_ratio and args.bc_schedule != "ratio":
+    default = type(args)()
+    if args.bc_ratio != default.bc_ratio and args.bc_schedule != "ratio":
         raise ConfigError("--bc-ratio needs --bc-schedule ratio (the episode schedule does not read it)")
+    for name in ("beta", "count_key"):  # --im none (RAPID alone) pays no bonus: nothing reads them
+        if args.im == "none" and getattr(args, name) != getattr(default, name):
+            raise ConfigError(f"--{name.replace('_', '-')} needs an intrinsic reward (--im none pays none)")
 
 
 class BCSchedule:

@@ -28,6 +28,8 @@ SMALL = ["--env", "MiniGrid-Empty-5x5-v0", "--num-envs", "4", "--num-steps", "32
     (pr, ["--bc-ratio", "4:²"], "--bc-ratio must look like 4:1"),
     # options the run would silently ignore
     (pr, ["--bc-ratio", "4:1"], "--bc-ratio needs --bc-schedule ratio"),
+    (pr, ["--im", "none", "--beta", "0.01"], "--beta needs an intrinsic reward"),
+    (pr, ["--im", "none", "--count-key", "grid"], "--count-key needs an intrinsic reward"),
     (pb, ["--network", "default", "--activation", "tanh"], "--activation needs --network lightweight"),
 ])
 def test_bad_input_is_one_line_before_any_work(module, argv, message, capsys, monkeypatch):
@@ -232,8 +234,10 @@ def test_rapid_options_run(extra, tmp_path, monkeypatch):
     assert clips and set(clips) == {0.5 if old_bc else None}
     if extra[1] == "none":  # RAPID alone: no intrinsic reward at all
         assert all(r["charts/intrinsic_reward"] == 0.0 for r in rows)
+        assert all(np.isnan(r["charts/unique_states"]) for r in rows) and summary["unique_states"] is None
     else:
         assert rows[0]["charts/intrinsic_reward"] > 0
+        assert rows[-1]["charts/unique_states"] == summary["unique_states"] > 0
     if "--w0" in extra:
         assert rows[-1]["rapid/w0_S_ext"] == 0.0
     assert any(r["losses/bc_grad_norm"] > 0 for r in rows)  # the BC steps' gradient norm is logged
