@@ -26,13 +26,15 @@ import tarfile
 
 
 def finished(run_dir):
-    if os.path.isfile(os.path.join(run_dir, "stopped_at_optimal")):  # run_grid's --stop-at-optimal
-        return True
+    """Run to its budget, or stopped by run_grid at the optimal return (its marker, and a summary
+    with the frames to optimal: the marker is written before the stop that writes the summary)."""
     try:
         with open(os.path.join(run_dir, "summary.json")) as f:
-            return not json.load(f).get("interrupted", True)
+            s = json.load(f)
     except (OSError, ValueError):
         return False
+    at_optimal = os.path.isfile(os.path.join(run_dir, "stopped_at_optimal")) and s.get("frames_to_optimal") is not None
+    return s.get("interrupted", True) is False or at_optimal
 
 
 def runs(workdir):

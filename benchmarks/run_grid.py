@@ -104,14 +104,16 @@ def command(run, grid_name, workers, python=sys.executable, extra=()):
 def status(run_dir):
     """'done', 'resume' (a checkpoint to continue from) or 'new'."""
     summary = os.path.join(run_dir, "summary.json")
-    if os.path.isfile(os.path.join(run_dir, "stopped_at_optimal")):
-        return "done"
     try:
         with open(summary) as f:
             s = json.load(f)
     except (OSError, ValueError):  # none yet, or half written by a killed script: no verdict
         s = {}
     if s.get("interrupted") is False:  # its budget's last whole batch may end short of it
+        return "done"
+    # stopped at the optimal return: the marker is written before the SIGTERM, so it counts only
+    # once the summary that the stop writes has the frames to optimal (not if the run died first)
+    if os.path.isfile(os.path.join(run_dir, "stopped_at_optimal")) and s.get("frames_to_optimal") is not None:
         return "done"
     return "resume" if os.path.isfile(os.path.join(run_dir, "checkpoint.pt")) else "new"
 

@@ -9,7 +9,8 @@ parentheses (thesis Tables 4.2 to 4.5). A mean needs every seed to have reached 
 one did not, the cell says "> budget" (budget in millions), keeping the 95% figure when all
 seeds reached that ("> 30 (29.96)", as Table 4.5 does), and "[1/3 reached]" says how many
 did reach the optimal return. "[2/3 seeds]" marks a cell with fewer finished runs than the
-grid has seeds, and "-" one with none. Next to each env column stands the thesis's published
+grid has seeds, and "-" one with none; "n/a" an env without an optimal return (MN12S10: the
+thesis gives none; a script's --optimal-return sets one). Next to each env column stands the thesis's published
 cell, where benchmarks/thesis_results.json has it.
 
 `--per-run` lists each run instead: its frames, frames to the optimal return and to 95%, its
@@ -49,12 +50,15 @@ def read_summaries(workdir, grid, label, env_id, seeds):
     for seed in seeds:
         path = os.path.join(workdir, "runs", grid, label, f"{env_id}__seed{seed}", "summary.json")
         if os.path.isfile(path):
-            with open(path) as f:
-                summary = json.load(f)
-            # stopped before its budget, not at the optimal return: no verdict yet (not "> budget")
-            stopped_at_optimal = os.path.isfile(os.path.join(os.path.dirname(path), "stopped_at_optimal"))
-            summary["_unfinished"] = (summary.get("interrupted", False) and not stopped_at_optimal
-                                      and summary.get("frames_to_optimal") is None)
+            try:
+                with open(path) as f:
+                    summary = json.load(f)
+            except ValueError:  # half written by a run killed while writing it: no verdict yet
+                summary = {"_unfinished": True}
+            # stopped before its budget and before the optimal return: no verdict yet (not "> budget");
+            # run_grid's stopped_at_optimal marker alone is none (the run may have died before its summary)
+            summary.setdefault("_unfinished", summary.get("interrupted", False)
+                               and summary.get("frames_to_optimal") is None)
             out.append(summary)
     return out
 
@@ -67,6 +71,8 @@ def cell(summaries, n_seeds):
     note = f" [{unfinished} unfinished]" if unfinished else ""
     if not summaries:
         return "-" + note, {"seeds": 0, "unfinished": unfinished}
+    if all(s.get("optimal_return") is None for s in summaries):  # e.g. MN12S10 (none in the thesis)
+        return "n/a (no optimal return)" + note, {"seeds": len(summaries), "unfinished": unfinished}
     budget = max(s["total_timesteps"] for s in summaries) / 1e6
     opt = [s.get("frames_to_optimal") for s in summaries]
     p95 = [s.get("frames_to_95_optimal") for s in summaries]
@@ -83,8 +89,8 @@ def cell(summaries, n_seeds):
     reached = sum(x is not None for x in opt)
     if 0 < reached < len(summaries):
         text += f" [{reached}/{len(summaries)} reached]"
-    if len(summaries) + unfinished < n_seeds:
-        text += f" [{len(summaries) + unfinished}/{n_seeds} seeds]"
+    if len(summaries) < n_seeds:  # a mean over fewer seeds than the grid runs
+        text += f" [{len(summaries)}/{n_seeds} seeds]"
     text += note
     numbers = {"seeds": len(summaries), "budget_M": budget, "optimal_M": opt_m, "optimal95_M": p95_m,
                "reached": reached, "per_seed_optimal_M": [None if x is None else x / 1e6 for x in opt]}

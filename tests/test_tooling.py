@@ -67,6 +67,24 @@ def test_a_damaged_summary_is_no_verdict(tmp_path):
     assert run_grid.status(str(run)) == "resume"
 
 
+def test_the_optimal_marker_counts_only_with_a_summary_that_reached_it(tmp_path):
+    """run_grid writes stopped_at_optimal before its SIGTERM; a run that died before writing its
+    summary (an earlier launch's, or none) resumes, in the runner and in carry_runs."""
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import carry_runs
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "checkpoint.pt").write_bytes(b"")
+    (run / "stopped_at_optimal").write_text("")
+    for summary, verdict in ((None, "resume"), ({"interrupted": True, "frames_to_optimal": None}, "resume"),
+                             ({"interrupted": True, "frames_to_optimal": 5000}, "done")):
+        if summary is not None:
+            (run / "summary.json").write_text(json.dumps(summary))
+        assert run_grid.status(str(run)) == verdict
+        assert carry_runs.finished(str(run)) == (verdict == "done")
+
+
 def test_a_finished_run_whose_budget_is_not_a_whole_number_of_batches_is_done(tmp_path):
     # 3M frames in batches of 128 end at 2,999,936: relaunched, such a run was resumed for nothing,
     # and the empty launch's summary (wall time 0, SPS 0) replaced the run's
@@ -284,7 +302,20 @@ def test_table_cells_reached_only_95_and_never(tmp_path):
         {"label": "running", "script": "ppo_counts.py", "flags": [], "envs": {env: 1_000_000}, "seeds": [1, 2, 3]},
         {"label": "stopped", "script": "ppo_counts.py", "flags": [], "envs": {env: 1_000_000}, "seeds": [1]},
         {"label": "budgets", "script": "ppo_counts.py", "flags": [], "envs": {env: 1_000_000}, "seeds": [1, 2]},
+        {"label": "atopt", "script": "ppo_counts.py", "flags": [], "envs": {env: 1_000_000}, "seeds": [1]},
+        {"label": "noopt", "script": "ppo_counts.py", "flags": [], "envs": {env: 1_000_000}, "seeds": [1]},
+        {"label": "half", "script": "ppo_counts.py", "flags": [], "envs": {env: 1_000_000}, "seeds": [1, 2]},
     ], "hand")
+    run = fake_run(tmp_path, "hand", "atopt", env, 1, 700_000, 500_000)  # stopped by run_grid at optimal
+    summary = json.loads((run / "summary.json").read_text())
+    (run / "summary.json").write_text(json.dumps({**summary, "interrupted": True, "global_step": 710_000}))
+    (run / "stopped_at_optimal").write_text("")
+    run = fake_run(tmp_path, "hand", "noopt", env, 1, None, None)  # no optimal return (MN12S10)
+    summary = json.loads((run / "summary.json").read_text())
+    (run / "summary.json").write_text(json.dumps({**summary, "optimal_return": None}))
+    fake_run(tmp_path, "hand", "half", env, 1, 400_000, 300_000)
+    run = fake_run(tmp_path, "hand", "half", env, 2, 600_000, 500_000)
+    (run / "summary.json").write_text((run / "summary.json").read_text()[:30])  # killed while writing it
     # interrupted after it reached the optimal return (no run_grid marker): a result, not unfinished
     run = fake_run(tmp_path, "hand", "stopped", env, 1, 800_000, 600_000)
     summary = json.loads((run / "summary.json").read_text())
@@ -301,7 +332,9 @@ def test_table_cells_reached_only_95_and_never(tmp_path):
     fake_run(tmp_path, "hand", "never", env, 2, None, 900_000)
     fake_run(tmp_path, "hand", "partial", env, 1, 300_000, 200_000)
     fake_run(tmp_path, "hand", "running", env, 1, 500_000, 400_000)
-    for seed, marker in ((2, False), (3, True)):  # stopped mid-run, and stopped by run_grid at the optimal return
+    # stopped mid-run; and with run_grid's optimal marker but a summary without the frames to optimal
+    # (the run died after the marker, before its stop wrote the summary): both unfinished
+    for seed, marker in ((2, False), (3, True)):
         run = fake_run(tmp_path, "hand", "running", env, seed, None, 300_000)
         summary = json.loads((run / "summary.json").read_text())
         (run / "summary.json").write_text(json.dumps({**summary, "interrupted": True, "global_step": 400_000}))
@@ -310,8 +343,9 @@ def test_table_cells_reached_only_95_and_never(tmp_path):
     _, envs, rows = tables.build(grid, str(tmp_path), thesis_path=str(tmp_path / "none.json"))
     cells = {label: c[env][0] for label, c, _ in rows}
     assert cells == {"reached": "0.60 (0.45)", "only95": "> 1 (0.70) [1/2 reached]", "never": "> 1", "partial": "0.30 (0.20) [1/3 seeds]",
-                     "missing": "-", "running": "> 1 (0.35) [1/2 reached] [1 unfinished]", "stopped": "0.80 (0.60)",
-                     "budgets": "> 2"}
+                     "missing": "-", "running": "0.50 (0.40) [1/3 seeds] [2 unfinished]", "stopped": "0.80 (0.60)",
+                     "budgets": "> 2", "atopt": "0.70 (0.50)", "noopt": "n/a (no optimal return)",
+                     "half": "0.40 (0.30) [1/2 seeds] [1 unfinished]"}
     md = tables.markdown(*tables.build(grid, str(tmp_path), thesis_path=str(tmp_path / "none.json")))
     assert md.splitlines()[0] == "| experiment | MN7S4 |" and "| reached | 0.60 (0.45) |" in md
     csv_rows = tables.csv_text(*tables.build(grid, str(tmp_path))).splitlines()
@@ -595,7 +629,7 @@ def test_carry_runs_keeps_the_checkpoints_of_unfinished_runs_only(tmp_path):
     done, going = old / "runs" / "g" / "A" / "env__seed1", old / "runs" / "table33" / "CC__seed1"
     optimal = old / "runs" / "g" / "A" / "env__seed2"  # stopped by run_grid at the optimal return
     for d, summary in ((done, '{"interrupted": false}'), (going, '{"interrupted": true}'),
-                       (optimal, '{"interrupted": true}')):
+                       (optimal, '{"interrupted": true, "frames_to_optimal": 1}')):
         (d / "videos").mkdir(parents=True)
         (d / "videos" / "ep0.mp4").write_bytes(b"\0" * 10)
         (d / "config.json").write_text("{}")
