@@ -9,7 +9,10 @@ skilled agent's episodes to 80% success through the corridor (_OPT); the steps t
 successful games of the last 100 episodes. A finished run's figures are its tracker's
 (summary.json); a run still going is read from metrics.jsonl, at the first update whose logged
 100-episode rate reaches the mark (the episode count then, so at most one update late), and is
-marked "running". `> N` means not reached within the N episodes the run has had.
+marked "running". `> N` means not reached within the N episodes the run has had. One row per
+run (the thesis's rows are one seed each). A run is named as the thesis names it: IC_IC with 3 or
+6 games per agent is IC_IC_3r / IC_IC_6r, a preset with --curiosity-off-after-episodes 1000 gets
+_1000 (CC_CC_sh_action_1000 is `--config CC_CC_sh_action --curiosity-off-after-episodes 1000`).
 """
 import argparse
 import json
@@ -27,25 +30,45 @@ AGENTS = ("skilled", "non_skilled")
 # Thesis Table 3.3 (../shared/reference/thesis.txt, lines 1237-1249): episodes to 90% success
 # (skilled, non-skilled), to 80% through the corridor (skilled), steps to the goal (mean +- std).
 THESIS = {
-    "IC_IC": (">= 6000", ">= 6000", ">= 6000", "-", "-"),
+    "IC_IC_3r": (">= 6000", ">= 6000", ">= 6000", "-", "-"),
+    "IC_IC_6r": (">= 6000", ">= 6000", ">= 6000", "-", "-"),
     "CC_IC": ("1522", "1110", "3668", "410.72 +- 12.15", "470.98 +- 19.15"),
     "CC_CC_sh": ("1309", "1026", "3445", "403.07 +- 9.25", "455.88 +- 5.05"),
     "CC_CC_sh_action": ("1412", "1007", "2389", "456.81 +- 6.24", "530.27 +- 8.47"),
     "CC_CC_sh_action_filter": ("1208", "858", "2378", "418.47 +- 7.91", "492.2 +- 21.06"),
+    "CC_CC_sh_action_1000": ("1213", "937", ">= 6000", "314.45 +- 7.17", "267 +- 3.17"),
+    "CC_CC_sh_action_3000": ("1722", "886", "2472", "267.9 +- 7.57", "294.64 +- 3.44"),
 }
 
 
+def thesis_name(config):
+    """The run's name in Table 3.3 (Sec. 3.4.2: IC_IC ran with 3 and with 6 games per agent)."""
+    name = config["config"]
+    if name == "IC_IC":
+        name += f"_{config.get('num_envs_per_agent') or 3}r"
+    if config.get("curiosity_off_after_episodes") is not None:
+        name += f"_{config['curiosity_off_after_episodes']}"
+    return name
+
+
 def read_run(run_dir):
-    """The run's config, its metrics rows and its summary (None while it runs)."""
+    """The run's config, its metrics rows and its summary (None while it runs). A line or a summary
+    half written by a run killed while writing it is left out (the run reads as running)."""
     with open(os.path.join(run_dir, "config.json")) as f:
         config = json.load(f)
+    rows = []
     with open(os.path.join(run_dir, "metrics.jsonl")) as f:
-        rows = [json.loads(line) for line in f if line.strip()]
+        for line in f:
+            try:
+                rows.append(json.loads(line))
+            except ValueError:
+                pass
     summary = None
-    path = os.path.join(run_dir, "summary.json")
-    if os.path.exists(path):
-        with open(path) as f:
+    try:
+        with open(os.path.join(run_dir, "summary.json")) as f:
             summary = json.load(f)
+    except (OSError, ValueError):
+        pass
     return config, rows, summary
 
 
@@ -76,8 +99,8 @@ def row(run_dir):
     for agent in AGENTS:
         steps = summary[agent]["steps_to_goal"] if finished else last.get(f"{agent}/steps_to_goal")
         cells.append(f"{steps:.1f}" if steps is not None and steps == steps else "-")
-    name = config["config"] + ("" if finished else " (running)")
-    return config["config"], name, cells, rows
+    name = thesis_name(config) + ("" if finished else " (running)")
+    return thesis_name(config), name, cells, rows
 
 
 def curves(runs, out):

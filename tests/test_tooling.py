@@ -493,17 +493,19 @@ def test_the_reproduction_queue_names_runnable_grids(capsys):
 
 def test_table33_reads_hetero_runs_beside_the_thesis(tmp_path, capsys):
     """A running run's marks come from metrics.jsonl (the first update at or above them, with 100
-    episodes in the window), a finished one's from summary.json; unreached marks read '> N'."""
+    episodes in the window), a finished one's from summary.json; unreached marks read '> N'; a run
+    is named and set beside the thesis's row as Table 3.3 names it; a line or summary half written
+    by a killed run is left out."""
     sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
     import table33
 
-    def run(name, config, rows, summary=None):
+    def run(name, config, rows, summary=None, **flags):
         d = tmp_path / name
         d.mkdir()
-        (d / "config.json").write_text(json.dumps({"config": config}))
+        (d / "config.json").write_text(json.dumps({"config": config, **flags}))
         (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
         if summary is not None:
-            (d / "summary.json").write_text(json.dumps(summary))
+            (d / "summary.json").write_text(summary if isinstance(summary, str) else json.dumps(summary))
         return str(d)
 
     def r(ep_s, sr_s, opt, ep_n, sr_n, steps=(float("nan"), 500.0)):
@@ -528,13 +530,23 @@ def test_table33_reads_hetero_runs_beside_the_thesis(tmp_path, capsys):
     resumed = run("resumed", "PPO", [{**r(150, 0.91, 0.0, 150, 0.95), "skilled/episodes_to_90_success": None,
                                       "non_skilled/episodes_to_90_success": 140,
                                       "skilled/episodes_to_80_success_opt": None}])
+    # killed while writing: the last metrics line and the summary are cut short
+    off = run("off", "CC_CC_sh_action", [r(120, 0.95, 0.0, 120, 0.5)], summary='{"interrupted": fa',
+              curiosity_off_after_episodes=1000)
+    with open(os.path.join(off, "metrics.jsonl"), "a") as f:
+        f.write('{"skilled/episodes": 13')
+    six = run("six", "IC_IC", [r(10, 0.0, 0.0, 10, 0.0)], num_envs_per_agent=6)
     png = tmp_path / "plots" / "t.png"
-    lines = table33.main([running, done, stopped, resumed, "--out", str(png)])
+    lines = table33.main([running, done, stopped, resumed, off, six, "--out", str(png)])
     assert "| PPO (running) | > 150 | 140 | > 150 |" in "\n".join(lines), lines
     assert lines[2] == "| CC_CC_sh_action_filter (running) | 150 | 120 | > 150 | 420.5 | 480.2 |"
     assert lines[3].startswith("| CC_CC_sh_action_filter, thesis | 1208 | 858 | 2378 |")
-    assert lines[4] == "| IC_IC | > 300 | 2 | > 300 | 1200.0 | 999.0 |"
+    assert lines[4] == "| IC_IC_3r | > 300 | 2 | > 300 | 1200.0 | 999.0 |"
+    assert lines[5].startswith("| IC_IC_3r, thesis | >= 6000 | >= 6000 | >= 6000 |")
     assert lines[6] == "| CC_IC (running) | 100 | > 100 | > 100 | - | 500.0 |"
+    assert lines[9] == "| CC_CC_sh_action_1000 (running) | 120 | > 120 | > 120 | - | 500.0 |"
+    assert lines[10].startswith("| CC_CC_sh_action_1000, thesis | 1213 | 937 | >= 6000 | 314.45")
+    assert lines[11].startswith("| IC_IC_6r (running) |") and lines[12].startswith("| IC_IC_6r, thesis |")
     assert png.stat().st_size > 10_000
     with pytest.raises(SystemExit):
         table33.main([str(tmp_path / "nothing")])
