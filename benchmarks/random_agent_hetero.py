@@ -62,8 +62,11 @@ def main(argv=None):
     p.add_argument("--agent", choices=("skilled", "non_skilled"), default="skilled")
     p.add_argument("--games", type=int, default=400)
     p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--max-steps", type=int, default=2600, help="the episode cap (the thesis's Setup 3: 2600)")
+    p.add_argument("--max-steps", type=int, default=None,
+                   help="the episode cap; default the script's (2100 in Setups 1, 2, 2600 in Setup 3)")
     args = p.parse_args(argv)
+    if args.max_steps is None:
+        args.max_steps = ph.resolve_args(ph.Args(setup=args.setup)).max_episode_steps
     if args.games <= 0 or args.max_steps <= 0:
         p.error("--games and --max-steps must be positive")
     play(args.setup, args.agent == "skilled", args.games, args.seed, args.max_steps,

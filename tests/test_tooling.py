@@ -474,6 +474,12 @@ def test_random_agent_hetero_counts_games_and_wins(monkeypatch, capsys):
     assert row["standard_error"] == pytest.approx((0.5 * 0.5 / 4) ** 0.5)
     rah.main(["--games", "1", "--max-steps", "5"])
     assert json.loads(capsys.readouterr().out.splitlines()[-1])["games"] == 1
+    caps = {}  # the default cap is the training script's for that setup (thesis: 2100 in Setups 1, 2)
+    monkeypatch.setattr(rah, "play", lambda setup, skilled, games, seed, max_steps, report:
+                        caps.update({setup: max_steps}))
+    for setup in (1, 2, 3):
+        rah.main(["--setup", str(setup)])
+    assert caps == {1: 2100, 2: 2100, 3: 2600}
 
 
 def test_the_reproduction_queue_names_runnable_grids(capsys):
