@@ -28,12 +28,14 @@ def register(rooms):
 
 
 def return_at(metrics_path, frame):
-    """The 100-episode mean logged by the last update at or before `frame`."""
+    """The 100-episode mean logged by the last update at or before `frame` (rows without it, such
+    as --eval-interval's, are skipped)."""
     value = float("nan")
     for line in open(metrics_path):
         row = json.loads(line)
-        if row["global_step"] <= frame and not math.isnan(row["charts/episodic_return"]):
-            value = row["charts/episodic_return"]
+        r = row.get("charts/episodic_return")
+        if r is not None and row.get("global_step", math.inf) <= frame and not math.isnan(r):
+            value = r
     return value
 
 

@@ -459,7 +459,8 @@ def test_small_mazes_runs_both_variants_and_reads_the_return_at_a_frame(tmp_path
     assert [(r["variant"], r["seed"]) for r in rows] == [("a", 1), ("b", 1)]
     metrics = tmp_path / "m.jsonl"
     metrics.write_text("\n".join(json.dumps({"global_step": g, "charts/episodic_return": r})
-                                 for g, r in [(1000, float("nan")), (2000, 0.25), (3000, 0.5)]) + "\n")
+                                 for g, r in [(1000, float("nan")), (2000, 0.25), (3000, 0.5)]) + "\n"
+                       + json.dumps({"global_step": 2200, "eval/episodic_return": 0.9}) + "\n")  # an eval row
     assert small_mazes.return_at(str(metrics), 2500) == 0.25
     assert small_mazes.return_at(str(metrics), 3000) == 0.5
 
