@@ -7,8 +7,9 @@ curves: one figure per env id of the grid; per experiment, the mean over seeds o
 100-episode mean extrinsic return against frames, with a band of one standard deviation over
 seeds either side (the thesis reports mean and standard deviation, lines 1533 and 1758), and the
 optimal return (black) and 95% of it (brown) as horizontal lines. Seeds are put on a common
-frame axis; a run stopped early (at the optimal return) is drawn up to where it stopped, and past
-that point the mean and band are of the seeds still running (so the mean can step down there).
+frame axis; a run that run_grid stopped at the optimal return holds its last value from there
+(it has solved the env), and a run that ended otherwise short of the others (still running, or
+killed) leaves the mean and band there to the seeds that go on.
 
 heatmaps: every 2-D array saved as a .npy file in the run folder (for example the visitation
 counts and value-difference maps of ppo_hetero_centralized.py) becomes one image.
@@ -47,16 +48,28 @@ def band(ys):
     return mean, mean - std, mean + std
 
 
-def on_common_axis(curves, points=200):
-    """Resamples each (frames, returns) curve on one frame axis; past its end a curve is NaN."""
+def on_common_axis(curves, points=200, hold=None):
+    """Resamples each (frames, returns) curve on one frame axis; past its end a curve is NaN, or
+    its last value where hold[i] is true."""
     end = max(f[-1] for f, _ in curves if len(f))
     x = np.linspace(0, end, points)
     ys = []
-    for f, r in curves:
+    for i, (f, r) in enumerate(curves):
         y = np.interp(x, f, r, left=0.0) if len(f) else np.full_like(x, np.nan)
-        y[x > (f[-1] if len(f) else -1)] = np.nan
+        if not (hold is not None and hold[i] and len(f)):
+            y[x > (f[-1] if len(f) else -1)] = np.nan
         ys.append(y)
     return x, np.vstack(ys)
+
+
+def solved(run_dir):
+    """Stopped by run_grid at the optimal return (its marker, and a summary that reached it)."""
+    try:
+        with open(os.path.join(run_dir, "summary.json")) as f:
+            reached = json.load(f).get("frames_to_optimal") is not None
+    except (OSError, ValueError):
+        return False
+    return reached and os.path.isfile(os.path.join(run_dir, "stopped_at_optimal"))
 
 
 def curves(grid_path, workdir=".", out="."):
@@ -76,16 +89,18 @@ def curves(grid_path, workdir=".", out="."):
                 continue
             runs = [os.path.join(workdir, "runs", grid["name"], exp["label"], f"{env_id}__seed{s}") for s in exp["seeds"]]
             runs = [r for r in runs if os.path.isfile(os.path.join(r, "metrics.jsonl"))]
-            data = [load_curve(r) for r in runs]
-            data = [d for d in data if len(d[0])]
-            if not data:
+            runs = [r for r in runs if len(load_curve(r)[0])]
+            if not runs:
                 continue
+            data = [load_curve(r) for r in runs]
             for r in runs:
                 summary = os.path.join(r, "summary.json")
-                if os.path.isfile(summary):
+                try:
                     with open(summary) as f:
                         optimal[env_id] = json.load(f).get("optimal_return") or optimal.get(env_id)
-            x, ys = on_common_axis(data)
+                except (OSError, ValueError):  # none yet, or half written by a killed run
+                    pass
+            x, ys = on_common_axis(data, hold=[solved(r) for r in runs])
             with warnings.catch_warnings():  # columns past every run's end are all-NaN
                 warnings.simplefilter("ignore", RuntimeWarning)
                 mean, lo, hi = band(ys)

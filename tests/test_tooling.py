@@ -403,6 +403,15 @@ def test_curves_and_heatmaps_are_written(tmp_path):
     assert frames[0] == 1000 and returns[-1] == 1.0  # the NaN row before any episode is dropped
     x, ys = plots.on_common_axis([(np.array([0.0, 10.0]), np.array([0.0, 1.0])), (np.array([0.0, 5.0]), np.array([0.0, 1.0]))], 11)
     assert ys[0, 5] == pytest.approx(0.5) and np.isnan(ys[1, 6])  # a shorter run ends, it is not extended
+    x, ys = plots.on_common_axis([(np.array([0.0, 10.0]), np.array([0.0, 1.0])),
+                                  (np.array([0.0, 5.0]), np.array([0.0, 1.0]))], 11, hold=[False, True])
+    assert ys[1, 10] == 1.0  # one stopped at the optimal return holds it
+    solved = fake_run(tmp_path, "curves", "b", env, 1, None, None)
+    assert not plots.solved(solved)
+    (solved / "stopped_at_optimal").write_text("")
+    assert not plots.solved(solved)  # the marker alone: it may have died before its summary
+    (solved / "summary.json").write_text(json.dumps({"interrupted": True, "frames_to_optimal": 5000}))
+    assert plots.solved(solved)
     mean, lo, hi = plots.band(np.array([[0.0, 1.0], [2.0, np.nan], [4.0, np.nan]]))  # the thesis's mean +- std
     assert mean.tolist() == [2.0, 1.0] and lo[0] == pytest.approx(2 - np.sqrt(8 / 3)) and hi[1] == 1.0
     np.save(tmp_path / "visits_agent0.npy", np.arange(30 * 26).reshape(30, 26))
