@@ -18,7 +18,7 @@ script's stdout and stderr in stdout.log there. A run whose summary.json says it
 skipped when the grid is launched again; an interrupted one resumes from its checkpoint
 (runs are started with --save-model; a script refuses a resume under another budget where the
 run reads it, --anneal-lr or a parametric beta: relaunch those with the same --budget-scale and
---max-timesteps). With --stop-at-optimal a run is stopped (SIGTERM, so it
+--max-timesteps; a changed budget shortens those schedules, and run_grid notes it). With --stop-at-optimal a run is stopped (SIGTERM, so it
 writes its summary) once the script prints that it reached the optimal return (frames to optimal
 by its own rule, under the run's --optimal-return): a frames-to-optimal table needs nothing after.
 
@@ -90,6 +90,24 @@ def expand(grid, budget_scale=1.0, max_timesteps=None, only=None, envs=None, see
                     continue
                 runs.append(Run(exp["label"], exp["script"], env_id, int(seed), budget, list(exp.get("flags", []))))
     return runs
+
+
+def schedule_notes(grid, runs):
+    """One line per experiment whose schedule runs over the run's budget (a parametric beta's F,
+    --anneal-lr) where --budget-scale or --max-timesteps changed that budget: not the grid's setup."""
+    notes = {}
+    for run in runs:
+        flags = run.flags
+        scheduled = [name for name, on in (
+            ("parametric beta (Eq. 4.7's F)", any(a == "--beta-schedule" and b == "parametric"
+                                                 for a, b in zip(flags, flags[1:]))),
+            ("--anneal-lr", "--anneal-lr" in flags)) if on]
+        grid_budget = next(int(float(e["envs"][run.env_id])) for e in grid["experiments"] if e["label"] == run.label)
+        if scheduled and run.budget != grid_budget and run.label not in notes:
+            notes[run.label] = (f"run_grid.py: note: {run.label}'s {' and '.join(scheduled)} follows the run's "
+                                f"budget, {run.budget:,} frames here, not the grid's {grid_budget:,}: "
+                                "a shorter schedule than the thesis's")
+    return list(notes.values())
 
 
 def command(run, grid_name, workers, python=sys.executable, extra=()):
@@ -290,6 +308,8 @@ def main(argv=None):
     except GridError as e:
         print(f"run_grid.py: error: {e}", file=sys.stderr)
         return 2
+    for note in schedule_notes(grid, runs):
+        print(note, file=sys.stderr)
     if args.slurm:
         script = slurm_script(args.grid, runs, args)
         if args.dry_run:

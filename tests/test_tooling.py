@@ -235,6 +235,21 @@ def test_bad_grid_input_is_one_line(tmp_path, capsys):
     assert "out of range" in capsys.readouterr().err
 
 
+def test_a_changed_budget_is_noted_where_a_schedule_follows_it(capsys):
+    """Eq. 4.7's F (and --anneal-lr) is the run's --total-timesteps: under --max-timesteps or
+    --budget-scale such a run decays faster than the grid's setup, and run_grid says so."""
+    grid = os.path.join(ROOT, "benchmarks", "grids", "ch4_beta.json")
+    assert run_grid.main([grid, "--dry-run", "--only", "COUNTS_pd", "COUNTS_s"]) == 0
+    assert "note" not in capsys.readouterr().err  # the grid's own budgets
+    assert run_grid.main([grid, "--dry-run", "--only", "COUNTS_pd", "COUNTS_s", "--max-timesteps", "1000"]) == 0
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and "COUNTS_pd's parametric beta" in err[0] and "1,000 frames here" in err[0], err
+    tiny = {"name": "t", "experiments": [{"label": "lr", "script": "ppo_counts.py", "flags": ["--anneal-lr"],
+                                          "envs": {"E": 100}, "seeds": [1]}]}
+    assert run_grid.schedule_notes(tiny, run_grid.expand(tiny, budget_scale=0.5))[0].startswith(
+        "run_grid.py: note: lr's --anneal-lr follows the run's budget, 50 frames")
+
+
 def test_slurm_script(tmp_path, capsys):
     grid = os.path.join(ROOT, "benchmarks", "grids", "repo_checks.json")
     assert run_grid.main([grid, "--slurm", "--dry-run", "--workdir", str(tmp_path), "--partition", "cpu",
