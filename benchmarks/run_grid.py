@@ -18,8 +18,8 @@ script's stdout and stderr in stdout.log there. A run whose summary.json says it
 skipped when the grid is launched again; an interrupted one resumes from its checkpoint
 (runs are started with --save-model; a script refuses a resume under another budget where the
 run reads it, --anneal-lr or a parametric beta: relaunch those with the same --budget-scale and
---max-timesteps; a changed budget shortens those schedules, and run_grid notes it). With --stop-at-optimal a run is stopped (SIGTERM, so it
-writes its summary) once the script prints that it reached the optimal return (frames to optimal
+--max-timesteps; a changed budget shortens those schedules, and run_grid notes it). With
+--stop-at-optimal a run is stopped (SIGTERM, so it writes its summary) once the script prints that it reached the optimal return (frames to optimal
 by its own rule, under the run's --optimal-return): a frames-to-optimal table needs nothing after.
 
 With more than one worker, each run gets `--torch-threads 1` (unless the grid sets it; the
