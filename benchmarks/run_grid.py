@@ -19,8 +19,9 @@ skipped when the grid is launched again; an interrupted one resumes from its che
 (runs are started with --save-model; a script refuses a resume under another budget where the
 run reads it, --anneal-lr or a parametric beta: relaunch those with the same --budget-scale and
 --max-timesteps; a changed budget shortens those schedules, and run_grid notes it). With
---stop-at-optimal a run is stopped (SIGTERM, so it writes its summary) once the script prints that it reached the optimal return (frames to optimal
-by its own rule, under the run's --optimal-return): a frames-to-optimal table needs nothing after.
+--stop-at-optimal a run is stopped (SIGTERM, so it writes its summary) once the script prints
+that it reached the optimal return (frames to optimal by its own rule, under the run's
+--optimal-return): a frames-to-optimal table needs nothing after.
 
 With more than one worker, each run gets `--torch-threads 1` (unless the grid sets it; the
 MiniGrid scripts' default already) so that N runs share N cores without oversubscribing them.
