@@ -24,17 +24,12 @@ import os
 import sys
 import tarfile
 
+import run_grid  # noqa: E402  (benchmarks/ is on the path when run as a script)
+
 
 def finished(run_dir):
-    """Run to its budget, or stopped by run_grid at the optimal return (its marker, and a summary
-    with the frames to optimal: the marker is written before the stop that writes the summary)."""
-    try:
-        with open(os.path.join(run_dir, "summary.json")) as f:
-            s = json.load(f)
-    except (OSError, ValueError):
-        return False
-    at_optimal = os.path.isfile(os.path.join(run_dir, "stopped_at_optimal")) and s.get("frames_to_optimal") is not None
-    return s.get("interrupted", True) is False or at_optimal
+    """Run to its budget, or stopped by run_grid at the optimal return (run_grid's own rule)."""
+    return run_grid.status(run_dir) == "done"
 
 
 def runs(workdir):

@@ -28,7 +28,8 @@ import matplotlib
 matplotlib.use("Agg")  # files only, no display
 import matplotlib.pyplot as plt  # noqa: E402
 
-from tables import SHORT, read_metrics  # noqa: E402  (benchmarks/ is on the path when run as a script)
+from run_grid import stopped_at_optimal  # noqa: E402  (benchmarks/ is on the path when run as a script)
+from tables import SHORT, read_metrics  # noqa: E402
 
 
 def load_curve(run_dir):
@@ -66,10 +67,9 @@ def solved(run_dir):
     """Stopped by run_grid at the optimal return (its marker, and a summary that reached it)."""
     try:
         with open(os.path.join(run_dir, "summary.json")) as f:
-            reached = json.load(f).get("frames_to_optimal") is not None
+            return stopped_at_optimal(run_dir, json.load(f))
     except (OSError, ValueError):
         return False
-    return reached and os.path.isfile(os.path.join(run_dir, "stopped_at_optimal"))
 
 
 def curves(grid_path, workdir=".", out="."):

@@ -120,6 +120,13 @@ def command(run, grid_name, workers, python=sys.executable, extra=()):
     return cmd
 
 
+def stopped_at_optimal(run_dir, summary):
+    """Stopped by --stop-at-optimal: the marker is written before the SIGTERM, so it counts only
+    with a summary (a dict) that has the frames to optimal, which the stop writes; a run that
+    died in between has the marker alone and resumes."""
+    return os.path.isfile(os.path.join(run_dir, "stopped_at_optimal")) and summary.get("frames_to_optimal") is not None
+
+
 def status(run_dir):
     """'done', 'resume' (a checkpoint to continue from) or 'new'."""
     summary = os.path.join(run_dir, "summary.json")
@@ -130,9 +137,7 @@ def status(run_dir):
         s = {}
     if s.get("interrupted") is False:  # its budget's last whole batch may end short of it
         return "done"
-    # stopped at the optimal return: the marker is written before the SIGTERM, so it counts only
-    # once the summary that the stop writes has the frames to optimal (not if the run died first)
-    if os.path.isfile(os.path.join(run_dir, "stopped_at_optimal")) and s.get("frames_to_optimal") is not None:
+    if stopped_at_optimal(run_dir, s):
         return "done"
     return "resume" if os.path.isfile(os.path.join(run_dir, "checkpoint.pt")) else "new"
 
