@@ -1,5 +1,6 @@
 """ppo_hetero_centralized.py: the modified maps in the real game, the critic and curiosity
 formulas on hand-made values, presets, bad input and smoke runs of every mode."""
+import copy
 import json
 import types
 
@@ -606,7 +607,7 @@ def test_rnd_input_standardised_clipped_shared_and_bonus_is_feature_mse():
 def test_episode_budget_curiosity_off_truncation_and_pictures(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     argv = ["--num-steps", "8", "--num-envs-per-agent", "2", "--max-episode-steps", "4", "--total-episodes", "6",
-            "--curiosity-off-after-episodes", "5", "--map-interval", "1", "--frame-skip", "2",
+            "--curiosity-off-after-episodes", "4", "--map-interval", "1", "--frame-skip", "2",
             "--progress-interval", "1000", "--map-dir", str(tmp_path / "maps"), "--run-name", "e"]
     summary = run_main(ph, argv)
     # every game is truncated after 4 steps: 4 games per agent and update, 2 episodes of 2 games (the
@@ -614,7 +615,8 @@ def test_episode_budget_curiosity_off_truncation_and_pictures(tmp_path, monkeypa
     assert summary["updates"] == 3 and summary["skilled"]["episodes"] == summary["non_skilled"]["episodes"] == 6
     assert summary["skilled"]["games"] == 12
     rows = [json.loads(line) for line in (tmp_path / "runs" / "e" / "metrics.jsonl").read_text().splitlines()]
-    assert [r["skilled/beta"] for r in rows] == [pytest.approx(1 / 3), pytest.approx(1 / 3), 0.0]  # 2, 4, then 6 >= 5
+    # off from the update at which the agent has its 4th episode (2 episodes, then 4 >= 4: off, not one late)
+    assert [r["skilled/beta"] for r in rows] == [pytest.approx(1 / 3), 0.0, 0.0]
     assert [r["skilled/games"] for r in rows] == [4, 8, 12]
     assert (tmp_path / "runs" / "e" / "value_diff.png").exists()
     assert np.isfinite(np.load(tmp_path / "runs" / "e" / "value_diff.npy")).sum() > 0
@@ -703,6 +705,28 @@ def test_critic_loss_is_on_v_or_on_q_of_the_taken_action(kind):
     with torch.no_grad():
         e, i, _ = critic(obs)
     col = torch.zeros_like(act) if kind == "independent" else act
+    pe, pi = e.gather(1, col[:, None])[:, 0], i.gather(1, col[:, None])[:, 0]
+    expected = 0.5 * (((pe - 0.7) ** 2).mean() + ((pi + 0.4) ** 2).mean()).item()
+    logs = ph.ppo_update(actor, torch.optim.Adam(actor.parameters()), critic, torch.optim.Adam(critic.parameters()),
+                         b, ph.resolve_args(ph.Args(update_epochs=1)), 0)
+    assert logs["skilled/value_loss"] == pytest.approx(expected, rel=1e-5)
+
+
+@pytest.mark.parametrize("kind", ["uvfa", "independent"])
+def test_a_recurrent_critics_loss_is_on_the_sequence_fed_a_t(kind):
+    # Setup 3's recurrent critics (Table 3.1's LSTM) learn from the rollout's sequences fed a_t, the
+    # action taken at s_t (Sec. 3.3), from the rollout's first LSTM state; Q(s_t, a_t) for uvfa
+    actor, critic = ph.Actor(5), ph.Critic(kind, recurrent=True)
+    b = _update_batch(actor)
+    b["act"] = np.array([[0, 4], [1, 3], [2, 2], [3, 1]])  # a different action at every step
+    b["start"] = np.zeros((4, 2), np.float32)
+    b["start"][0, 0] = b["start"][2, 1] = 1.0  # game 0 starts with the rollout; game 1 goes on from lstm0
+    b["lstm0"] = (torch.rand(1, 2, 128), torch.rand(1, 2, 128))
+    act = torch.as_tensor(b["act"])
+    with torch.no_grad():
+        e, i, _ = critic(torch.as_tensor(b["obs"]), act, 0, torch.as_tensor(b["start"]), b["lstm0"])
+        e, i = e.reshape(8, -1), i.reshape(8, -1)
+    col = torch.zeros(8, dtype=torch.long) if kind == "independent" else act.reshape(-1)
     pe, pi = e.gather(1, col[:, None])[:, 0], i.gather(1, col[:, None])[:, 0]
     expected = 0.5 * (((pe - 0.7) ** 2).mean() + ((pi + 0.4) ** 2).mean()).item()
     logs = ph.ppo_update(actor, torch.optim.Adam(actor.parameters()), critic, torch.optim.Adam(critic.parameters()),
@@ -812,6 +836,79 @@ def test_setup_3_moves_the_armour_and_spawn_spot_10_only(tmp_path):
     gx, gy = ph.GOAL_XY[3]
     near_goal = [t["type"] for t in things if np.hypot(float(t["x"]) - gx, float(t["y"]) - gy) < 64]
     assert near_goal == ["2018"]  # the armour alone
+
+
+def _same(a, b):
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    if isinstance(a, torch.Tensor):
+        return torch.equal(a, torch.as_tensor(b))
+    if isinstance(a, np.ndarray):
+        return np.array_equal(a, b)
+    return a == b
+
+
+def _learned_parts(curiosity_type, seed):
+    """What a hetero checkpoint holds (train's `saved`), fresh for `seed`."""
+    torch.manual_seed(seed)
+    actors = [ph.Actor(n) for n in (ph.N_UNION, ph.N_UNION - 1)]
+    critic = ph.Critic("uvfa")
+    critics = [critic, critic]
+    critic_opt = torch.optim.Adam(critic.parameters())
+    int_norm = [ph.IntrinsicReturnNorm(3, 0.99) for _ in range(2)]
+    int_norm[1].rms = int_norm[0].rms
+    return {"actors": actors, "critics": critics, "actor_optimizers": [torch.optim.Adam(a.parameters()) for a in actors],
+            "critic_optimizers": [critic_opt, critic_opt], "int_norm": int_norm,
+            "trackers": [ph.AgentTracker(games=3) for _ in range(2)],
+            "counts": ph.CountCuriosity("centralized", True, 3) if curiosity_type == "counts" else None,
+            "rnd": ph.RNDCuriosity("centralized", 8, 1e-3) if curiosity_type == "rnd" else None,
+            "maps": ph.FigureMaps()}
+
+
+@pytest.mark.parametrize("curiosity_type", ["counts", "rnd"])
+def test_a_hetero_checkpoint_puts_back_every_part_the_run_learned(curiosity_type, tmp_path):
+    """Every part of `saved` changed from its fresh state (networks and Adam, Eq. 3.6's G and
+    sigma, the trackers, counts or RND with its input statistics, the maps) is, after a checkpoint
+    and a restore into fresh parts, as it was; and so are the RNGs."""
+    saved = _learned_parts(curiosity_type, 1)
+    rng = np.random.default_rng(0)
+    for k, actor in enumerate(saved["actors"]):  # one Adam step each, so the moments are not empty
+        saved["actor_optimizers"][k].zero_grad()
+        actor(torch.rand(2, 4, 42, 42)).sum().backward()
+        saved["actor_optimizers"][k].step()
+    saved["critic_optimizers"][0].zero_grad()
+    sum(p.sum() for p in saved["critics"][0].parameters()).backward()
+    saved["critic_optimizers"][0].step()
+    for norm in saved["int_norm"]:
+        norm(rng.random((5, 3)))
+    for tracker in saved["trackers"]:
+        for g in range(4):
+            tracker.add(g % 2 == 0, False, 100 + g)
+    if saved["counts"] is not None:
+        for key in [(1, 1, 0), (2, 1, 0), (2, 1, 0)]:
+            saved["counts"].step(0, 0, key)
+    else:
+        frames = rng.random((6, 1, 42, 42)).astype(np.float32)
+        saved["rnd"].observe(0, frames)
+        saved["rnd"].update([frames, frames], 1.0)
+    saved["maps"].visits[0][3, 4] = 7
+    state = ph.checkpoint_state(types.SimpleNamespace(seed=1), 5, 1234, saved)
+    ph.save_checkpoint(str(tmp_path), state)
+    after_save = (np.random.rand(), torch.rand(1))
+    fresh = _learned_parts(curiosity_type, 2)
+    before = copy.deepcopy(ph.checkpoint_state(types.SimpleNamespace(seed=1), 5, 1234, fresh))  # not live
+    assert ph.restore(ph.load_checkpoint(str(tmp_path / "checkpoint.pt")), fresh) == (1234, 5)
+    assert (np.random.rand(), torch.rand(1)) == after_save
+    restored = ph.checkpoint_state(types.SimpleNamespace(seed=1), 5, 1234, fresh)
+    for name in ("actors", "critics", "actor_optimizers", "critic_optimizers", "int_norm", "trackers", "counts",
+                 "rnd", "maps"):
+        if state[name] is None:
+            continue
+        assert not _same(before[name], state[name]), f"{name}: the test did not change it"
+        assert _same(restored[name], state[name]), f"{name} is not put back"
+    assert fresh["int_norm"][1].rms is fresh["int_norm"][0].rms  # still one sigma for both agents
 
 
 def test_a_checkpoint_hands_the_tree_filters_held_back_steps_to_the_non_skilled_view():

@@ -167,6 +167,9 @@ def test_the_batch_values_and_advantages_each_agent_learns_from(kw, monkeypatch,
     calls = list(run.sampled)
     for u in range(U):
         term, trunc = run.field(4, u), run.field(5, u)
+        # a centralized critic (Eq. 3.3, 3.5) is one network both agents update; independent ones two
+        same = run.batches[u][0]["critic_id"] == run.batches[u][1]["critic_id"]
+        assert same == (run.args.critic in ("centralized", "uvfa")), run.args.critic
         for k in range(2):
             rec = run.batches[u][k]
             b = rec["b"]
