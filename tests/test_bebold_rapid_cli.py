@@ -72,13 +72,15 @@ def test_rapid_smoke_run_logs_the_diagnostics(tmp_path, monkeypatch):
 
 def test_rapid_episode_schedule_runs_five_bc_steps_per_finished_episode(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    run_main(pr, SMALL + ["--run-name", "e", "--bc-batch-size", "8"])
+    # a batch of 100: BC waits for a buffer that holds one (RAPID's code too), then runs per episode
+    run_main(pr, SMALL + ["--run-name", "e", "--bc-batch-size", "100", "--buffer-size", "200"])
     rows = read_jsonl(tmp_path / "runs" / "e" / "metrics.jsonl")
     finished = np.diff([0] + [r["charts/episodes"] for r in rows])
     assert finished.sum() > 0
-    for r, n in zip(rows, finished):
-        if r["rapid/buffer_size"] >= 8:
-            assert r["rapid/offpolicy_updates"] == n
+    full = [r["rapid/buffer_size"] >= 100 for r in rows]
+    assert any(full) and not all(full), [r["rapid/buffer_size"] for r in rows]
+    for r, n, f in zip(rows, finished, full):
+        assert r["rapid/offpolicy_updates"] == (n if f else 0)
         assert r["rapid/bc_steps"] == 5 * r["rapid/offpolicy_updates"]
     assert rows[-1]["rapid/xi"] == pytest.approx(sum(r["rapid/offpolicy_updates"] for r in rows) / len(rows))
 

@@ -32,6 +32,17 @@ def test_global_score_is_recomputed_when_counts_change():
     assert parts[1][1] == pytest.approx(0.5) and parts[1][2] == pytest.approx(0.5)
 
 
+def test_rank_cuts_by_the_global_score_under_the_new_counts():
+    """rank() scores a stored episode with S_global under today's counts, not those of its own rank."""
+    buf = pr.RankingBuffer(2, (1, 1, 1), (0.0, 0.0, 1.0))  # S_global alone
+    buf.add(obs(1, 2), [0, 0], ext_return=0.0)  # episode 0: S_global 1
+    buf.rank()
+    buf.add(obs(1, 2), [1, 1], ext_return=0.0)  # N(1) = N(2) = 2: episodes 0 and 1 at 1/sqrt(2)
+    buf.add(obs(5, 6), [2, 2], ext_return=0.0)  # episode 2: 1
+    buf.rank()
+    assert buf.actions.tolist() == [2, 2] and set(buf.episodes) == {2}  # a stale 1 would keep episode 0
+
+
 def test_ranking_keeps_the_best_transitions_and_cuts_an_episode():
     buf = pr.RankingBuffer(5, (1, 1, 1), (1.0, 0.1, 0.001))
     buf.add(obs(1, 2, 3, 4), [10, 11, 12, 13], ext_return=0.0)  # episode 0
@@ -134,6 +145,34 @@ def test_bc_update_lowers_the_cross_entropy_on_the_buffer():
     buf.rank()
     losses = [pr.bc_update(agent, opt, buf, 32, 0.5, torch.device("cpu"))[0] for _ in range(100)]
     assert losses[-1] < 0.5 * losses[0]
+
+
+def test_bc_samples_every_row_with_its_action():
+    buf = pr.RankingBuffer(10, (1, 1, 1), (1.0, 0.1, 0.001))
+    buf.add(obs(3, 4), [30, 40], ext_return=0.0)
+    buf.rank()
+    np.random.seed(0)
+    o, a = buf.sample(1000)
+    assert set(a.tolist()) == {30, 40} and (o.reshape(-1) * 10 == a).all()  # both rows, each with its own
+
+
+def test_bc_loss_is_the_cross_entropy_of_the_policy_on_the_stored_actions():
+    """Eq. 2.26: -mean log pi(a | o) over the sampled (o, a), as RAPID's code."""
+    import torch
+
+    torch.manual_seed(0)
+    agent = pr.Agent((7, 7, 3), 7, "lightweight")
+    buf = pr.RankingBuffer(100, (7, 7, 3), (1.0, 0.1, 0.001))
+    buf.add(np.random.default_rng(0).integers(0, 10, size=(6, 7, 7, 3)), [0, 1, 2, 3, 4, 5], ext_return=1.0)
+    buf.rank()
+    np.random.seed(1)
+    o, a = buf.sample(16)
+    with torch.no_grad():
+        logits, _ = agent(torch.from_numpy(o).float())
+        expected = -torch.log_softmax(logits, -1)[torch.arange(16), torch.from_numpy(a)].mean().item()
+    np.random.seed(1)  # the same sample
+    loss, _ = pr.bc_update(agent, torch.optim.SGD(agent.parameters(), lr=0.0), buf, 16, None, "cpu")
+    assert loss == pytest.approx(expected, rel=1e-6)
 
 
 @pytest.mark.parametrize("max_grad_norm", [None, 1e-3])
