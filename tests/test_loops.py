@@ -49,8 +49,9 @@ def tiny_env_fn(period=1000):
 
 
 def tiny_args(module, **kw):
+    kw = {"total_timesteps": 32, **kw}  # one rollout unless asked for more
     return module.Args(env_id="MiniGrid-Empty-5x5-v0", num_envs=2, num_steps=16, num_minibatches=1,
-                       total_timesteps=32, run_name="tiny", progress_interval=1000.0, **kw)
+                       run_name="tiny", progress_interval=1000.0, **kw)
 
 
 @pytest.mark.parametrize("module", [pc, pb, pr, prnd, pride, picm], ids=lambda m: m.__name__)
@@ -137,3 +138,81 @@ def test_neural_bonus_is_multiplied_by_the_episodic_factor(module, scaling, expe
     r = seen["r_int"][:, 0]  # env 0
     assert r[:5] == pytest.approx(2.0 * np.array(expected))
     assert r[5:10] == pytest.approx(2.0 * np.array(expected))  # the episodic table was cleared
+
+
+@pytest.mark.parametrize("module", [pride, picm], ids=lambda m: m.__name__)
+def test_the_im_optimizer_trains_every_dynamics_part_at_im_learning_rate(module, monkeypatch, tmp_path):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(module, "make_env", tiny_env_fn())
+    seen = {}
+
+    class Built(Exception):
+        pass
+
+    def capture(run, args, run_dir, ckpt, **state):
+        seen.update(state)
+        raise Built
+
+    monkeypatch.setattr(module.Run, "__init__", capture)
+    with pytest.raises(Built):
+        module.train(tiny_args(module, learning_rate=1e-4, im_learning_rate=3e-4))
+    params = lambda opt: {id(p) for g in opt.param_groups for p in g["params"]}
+    assert [g["lr"] for g in seen["im_optimizer"].param_groups] == [3e-4]
+    assert params(seen["im_optimizer"]) == {id(p) for p in seen["dynamics"].parameters()}  # phi, f and g
+    assert params(seen["optimizer"]) == {id(p) for p in seen["agent"].parameters()}
+
+
+@pytest.mark.parametrize("module", [pride, picm], ids=lambda m: m.__name__)
+def test_the_bonus_comes_from_the_dynamics_before_their_update(module, monkeypatch, tmp_path):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(module, "make_env", tiny_env_fn())
+    events = []
+    name = "ride_bonus" if module is pride else "icm_bonus"
+    real_bonus, real_update = getattr(module, name), module.dynamics_update
+
+    def bonus(*a):
+        events.append("bonus")
+        return real_bonus(*a)
+
+    def update(*a):
+        events.append("update")
+        return real_update(*a)
+
+    monkeypatch.setattr(module, name, bonus)
+    monkeypatch.setattr(module, "dynamics_update", update)
+    module.train(tiny_args(module, im_epochs=2, total_timesteps=64))
+    assert events == ["bonus", "update", "update"] * 2  # per rollout: the bonus, then --im-epochs steps
+
+
+@pytest.mark.parametrize("module", [pride, picm], ids=lambda m: m.__name__)
+def test_int_reward_norm_divides_the_episodically_scaled_bonus(module, monkeypatch, tmp_path):
+    """--int-reward-norm: sigma(G) of the bonus times its episodic factor, and that quotient is r_int."""
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(module, "make_env", tiny_env_fn(period=2))
+    constant_bonus(module, monkeypatch, 2.0)
+    factors, normed, rewards = [], [], []
+    real_scale, real_norm = module.EpisodicScale.__call__, module.IntrinsicReturnNorm.__call__
+    real_gae = module.compute_gae
+
+    def scale(self, keys, dones):
+        factors.append(real_scale(self, keys, dones))
+        return factors[-1]
+
+    def norm(self, r):
+        normed.append((np.array(r, copy=True), real_norm(self, r)))
+        return normed[-1][1]
+
+    def gae(r, *rest):
+        rewards.append(np.array(r, copy=True))
+        return real_gae(r, *rest)
+
+    monkeypatch.setattr(module.EpisodicScale, "__call__", scale)
+    monkeypatch.setattr(module.IntrinsicReturnNorm, "__call__", norm)
+    monkeypatch.setattr(module, "compute_gae", gae)
+    args = tiny_args(module, episodic_scaling="ep", int_reward_norm=True, total_timesteps=64)
+    module.train(args)
+    factors = np.array(factors).reshape(2, 16, 2)
+    assert len(normed) == len(rewards) == 2 and len(set(factors.reshape(-1).tolist())) > 1
+    for u in range(2):
+        assert normed[u][0] == pytest.approx(2.0 * factors[u])  # normalised after the episodic factor
+        assert rewards[u] == pytest.approx(args.beta * normed[u][1], rel=1e-6)  # r_ext = 0 in TinyEnv

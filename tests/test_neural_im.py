@@ -231,6 +231,40 @@ def test_each_im_network_has_its_gradient_clipped_on_its_own(module, monkeypatch
         assert seen[k] == pytest.approx(min(raw[k], args.im_max_grad_norm), rel=1e-4), (k, raw, seen)
 
 
+@pytest.mark.parametrize("module", [pride, picm])
+def test_the_im_clip_is_im_max_grad_norm_not_the_agents(module, monkeypatch):
+    torch.manual_seed(0)
+    dynamics = module.Dynamics(OBS_SHAPE, 7, "lightweight")
+    obs, nxt = (torch.randint(0, 10, (32,) + OBS_SHAPE).float() for _ in range(2))
+    parts = [dynamics.phi, dynamics.forward_model, dynamics.inverse_model]
+    seen = []
+
+    def step():
+        seen.extend(float(nn.utils.get_total_norm([p.grad for p in m.parameters()])) for m in parts)
+
+    optimizer = torch.optim.SGD(dynamics.parameters(), lr=0.0)
+    monkeypatch.setattr(optimizer, "step", step)
+    args = module.Args(im_max_grad_norm=1e-3, max_grad_norm=100.0)
+    module.dynamics_update(dynamics, optimizer, args, obs, nxt, torch.randint(0, 7, (32,)))
+    assert seen == pytest.approx([1e-3] * 3, rel=1e-3)  # each part at --im-max-grad-norm
+
+
+@pytest.mark.parametrize("module", [pride, picm])
+def test_the_forward_loss_trains_phi_of_s_prime_too(module):
+    """The forward model's target phi(s') is not detached (RIDE's and the thesis's code): the loss
+    ||f(phi(s), a) - phi(s')|| moves phi through s' as well."""
+    dynamics = tiny_dynamics(module)
+    dynamics.inverse_model = nn.Linear(4, 3)  # fits phi's 2 features (the lightweight one has more)
+    obs = torch.zeros(1, *OBS_SHAPE)  # phi(s) = 0 and f(0, a = 0) = 0: no gradient through s
+    nxt = one_hot_obs(0)
+    nxt.view(1, -1)[0, 1] = 4.0
+    nxt.view(1, -1)[0, 0] = 3.0  # phi(s') = (3, 4): the error's norm is 5
+    f_loss, _ = dynamics.losses(obs, nxt, torch.tensor([0]))
+    f_loss.backward()
+    grad = dynamics.phi.lin.weight.grad  # d||phi(s')|| / dW = (phi(s') / 5) x'^T
+    assert grad[0, 0].item() == pytest.approx(9 / 5) and grad[1, 1].item() == pytest.approx(16 / 5)
+
+
 @pytest.mark.parametrize("im_network", ["default", "lightweight"])
 def test_forward_and_inverse_losses_decrease_on_a_fixed_batch(im_network):
     torch.manual_seed(0)
