@@ -4,8 +4,9 @@ purpose re-records the files it changes and says why in its commit).
 
 Recorded with `python tests/test_golden.py --record [NAME ...]` (single-process loop, one torch
 thread) into tests/golden/{CPU}/, CPU the SIMD level torch's kernels use here
-(torch.backends.cpu.get_cpu_capability(): AVX512, AVX2, ...): the same code gives other last bits
-with other kernels. On a CPU with its own recorded set every key must be equal to the bit; on
+(torch.backends.cpu.get_cpu_capability(): AVX512, AVX2, ...) and the CPU's vendor: the same code
+gives other last bits with other kernels, and an AMD CPU with AVX512 gets other matmul and conv
+kernels than an Intel one (measured Dec 24 2026: bebold_defaults' first update differs). On a CPU with its own recorded set every key must be equal to the bit; on
 another the numbers must agree to float rounding (rel. 1e-4, abs. 1e-6) with a recorded set, and
 counters and strings exactly. ppo_hetero_centralized logs charts/SPS in its metrics lines: that
 key is left out of the comparison.
@@ -58,7 +59,17 @@ GOLDEN = {
 }
 UNTIMED_OUT = {"charts/SPS"}  # wall-clock figures that hetero logs with its metrics
 GOLDEN_DIR = os.path.join(HERE, "golden")
-CPU = torch.backends.cpu.get_cpu_capability()
+
+
+def cpu_kernels():
+    vendor = ""
+    if os.path.isfile("/proc/cpuinfo"):
+        with open("/proc/cpuinfo") as f:
+            vendor = next((line.split(":")[1].strip() for line in f if line.startswith("vendor_id")), "")
+    return "-".join(filter(None, [torch.backends.cpu.get_cpu_capability(), vendor]))
+
+
+CPU = cpu_kernels()
 
 
 def run(name, workdir, map_dir):
