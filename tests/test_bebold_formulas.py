@@ -73,6 +73,10 @@ def test_bebold_defaults_are_the_thesis_ch5_ones():
     assert a.env_id == "MiniGrid-KeyCorridorS4R3-v0"
     assert (a.beta, a.ent_coef, a.network, a.episodic_scaling) == (0.005, 0.01, "lightweight", "first")
     assert a.num_envs * a.num_steps == 2048
+    # Sec. 5.3.2's epochs and clip, RAPID's code's Adam eps, value clip and advantage normalisation;
+    # c1, lr and minibatches are this repo's (the module docstring)
+    assert (a.norm_adv, a.clip_vloss, a.clip_coef, a.update_epochs, a.adam_eps) == (True, True, 0.2, 4, 1e-5)
+    assert (a.vf_coef, a.learning_rate, a.num_minibatches) == (0.25, 3e-4, 16)
     r = pr.Args()
     assert (r.im, r.w0, r.w1, r.w2, r.buffer_size, r.bc_batch_size, r.bc_updates_per_episode) == (
         "bebold", 1.0, 0.1, 0.001, 10_000, 256, 5)

@@ -1,6 +1,7 @@
 """Formulas of ppo_counts.py against values computed by hand."""
 import math
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
@@ -69,11 +70,23 @@ def test_adaptive_beta_window():
 
 def test_adaptive_beta_is_per_env_and_survives_state_dict():
     ad = pc.AdaptiveBeta(1.0, 2, window=0)
-    ad(np.array([2.0, 0.0]))  # env1: H = 0 -> beta kept
+    assert ad(np.array([2.0, 0.0])) == pytest.approx([1.0, 1.0])  # env1: H = 0 (no bonus yet) -> beta kept
     restored = pc.AdaptiveBeta(1.0, 2, window=0)
     restored.load_state_dict(ad.state_dict())
     got = restored(np.array([1.0, 3.0]))
     assert got == pytest.approx([1 / 1.5, 1.0])
+
+
+def test_the_grid_count_key_is_the_agents_pose_and_the_grid():
+    """--count-key grid: the same cell facing elsewhere is another state; the same pose again is
+    the same state (no step counter or RNG in the key)."""
+    env = pc.FullStateKey(gym.make("MiniGrid-Empty-5x5-v0"))
+    _, info = env.reset(seed=0)
+    keys = [info["state_key"]]
+    for action in (0, 0, 0, 0, 2):  # four left turns, then forward
+        keys.append(env.step(action)[4]["state_key"])
+    assert len(set(keys[:4])) == 4 and keys[4] == keys[0]  # four directions, then back facing east
+    assert keys[5] != keys[4]  # moved one cell
 
 
 def test_combine_rewards():

@@ -377,24 +377,26 @@ def test_ngu_measures_the_return_of_its_exploiting_env_alone(module, monkeypatch
     assert (static["episodes"], static["final_episodic_return"]) == (7, pytest.approx((4 + 1.5) / 7))
 
 
-@pytest.mark.parametrize("raw", [False, True], ids=["scaled", "raw"])
-def test_ride_adaptive_beta_can_average_the_bonus_before_the_episodic_factor(raw, monkeypatch, tmp_path):
-    """--adaptive-raw-bonus: Eq. 4.8's G sums the bonus before the episodic factor, as the thesis's
-    2023 runs; by default the bonus the agent gets. The factor here is 1 in the first rollout and
-    0.25 after, so the two give other ratios G / H."""
+@pytest.mark.parametrize("module, raw", [(pride, False), (pride, True), (prnd, False)],
+                         ids=["ride-scaled", "ride-raw", "rnd-scaled"])
+def test_adaptive_beta_averages_the_bonus_the_agent_gets_or_the_raw_one(module, raw, monkeypatch, tmp_path):
+    """Eq. 4.8's G sums the bonus the agent gets (ppo_rnd, and ppo_ride by default); ppo_ride's
+    --adaptive-raw-bonus sums it before the episodic factor, as the thesis's 2023 runs. The factor
+    here is 1 in the first rollout and 0.25 after, so the two give other ratios G / H."""
     monkeypatch.chdir(tmp_path)
-    Scripts(pride, monkeypatch, [ENV0, ENV1])
-    spy = Spy(pride, monkeypatch)
-    known_falling_bonus(pride, monkeypatch)
+    Scripts(module, monkeypatch, [ENV0, ENV1])
+    spy = Spy(module, monkeypatch)
+    known_falling_bonus(module, monkeypatch)
     steps = []
 
     def factor(self, keys, dones):
         steps.append(1)
         return np.full(len(keys), 1.0 if len(steps) <= T else 0.25, np.float32)
 
-    monkeypatch.setattr(pride.EpisodicScale, "__call__", factor)
+    monkeypatch.setattr(module.EpisodicScale, "__call__", factor)
     beta = 0.2
-    pride.train(args_for(pride, beta=beta, beta_schedule="adaptive", int_reward_norm=False, adaptive_raw_bonus=raw))
+    extra = {"adaptive_raw_bonus": raw} if module is pride else {}
+    module.train(args_for(module, beta=beta, beta_schedule="adaptive", int_reward_norm=False, **extra))
     G = []
     for u, c in enumerate(spy.combine):
         scale = 1.0 if u == 0 else 0.25

@@ -184,7 +184,38 @@ def test_the_bonus_comes_from_the_dynamics_before_their_update(module, monkeypat
     assert events == ["bonus", "update", "update"] * 2  # per rollout: the bonus, then --im-epochs steps
 
 
-@pytest.mark.parametrize("module", [pride, picm], ids=lambda m: m.__name__)
+def rnd_calls(monkeypatch, tmp_path, **kw):
+    """Each call of RND's networks in a run: ("bonus", the observation statistics' count) under
+    inference mode, ("update", None) with gradients (the predictor's loss)."""
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(prnd, "make_env", tiny_env_fn())
+    calls, real = [], prnd.RND.forward
+
+    def forward(self, x):
+        calls.append(("bonus", self.obs_rms.count) if torch.is_inference_mode_enabled() else ("update", None))
+        return real(self, x)
+
+    monkeypatch.setattr(prnd.RND, "forward", forward)
+    args = tiny_args(prnd, obs_norm_init_steps=0, total_timesteps=64, **kw)
+    prnd.train(args)
+    return calls, args
+
+
+def test_rnd_scores_the_bonus_before_the_predictors_update(monkeypatch, tmp_path):
+    calls, args = rnd_calls(monkeypatch, tmp_path, im_epochs=2)
+    assert [c for c, _ in calls] == ["bonus", "update", "update"] * 2  # per rollout: the bonus, then --im-epochs steps
+
+
+def test_rnd_standardises_a_rollout_with_statistics_that_include_it(monkeypatch, tmp_path):
+    """The observation statistics take the rollout's s' in before its bonus is scored (as RND's
+    code), so the first rollout is standardised by its own mean and std."""
+    calls, args = rnd_calls(monkeypatch, tmp_path)
+    counts = [n for c, n in calls if c == "bonus"]
+    frames = args.num_envs * args.num_steps
+    assert counts == pytest.approx([1e-4 + frames, 1e-4 + 2 * frames])
+
+
+@pytest.mark.parametrize("module", [prnd, pride, picm], ids=lambda m: m.__name__)
 def test_int_reward_norm_divides_the_episodically_scaled_bonus(module, monkeypatch, tmp_path):
     """--int-reward-norm: sigma(G) of the bonus times its episodic factor, and that quotient is r_int."""
     monkeypatch.chdir(tmp_path)
