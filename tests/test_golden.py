@@ -6,7 +6,8 @@ Recorded with `python tests/test_golden.py --record [NAME ...]` (single-process 
 thread) into tests/golden/{CPU}/, CPU the SIMD level torch's kernels use here
 (torch.backends.cpu.get_cpu_capability(): AVX512, AVX2, ...) and the CPU's vendor: the same code
 gives other last bits with other kernels, and an AMD CPU with AVX512 gets other matmul and conv
-kernels than an Intel one (measured Dec 24 2026: bebold_defaults' first update differs). On a CPU with its own recorded set every key must be equal to the bit; on
+kernels than an Intel one (measured Dec 24 2026: bebold_defaults' first update differs). On a
+CPU with its own recorded set every key must be equal to the bit; on
 another the numbers must agree to float rounding (rel. 1e-4, abs. 1e-6) with a recorded set, and
 counters and strings exactly. ppo_hetero_centralized logs charts/SPS in its metrics lines: that
 key is left out of the comparison.

@@ -203,7 +203,8 @@ def rnd_calls(monkeypatch, tmp_path, **kw):
 
 def test_rnd_scores_the_bonus_before_the_predictors_update(monkeypatch, tmp_path):
     calls, args = rnd_calls(monkeypatch, tmp_path, im_epochs=2)
-    assert [c for c, _ in calls] == ["bonus", "update", "update"] * 2  # per rollout: the bonus, then --im-epochs steps
+    # per rollout: the bonus, then --im-epochs steps
+    assert [c for c, _ in calls] == ["bonus", "update", "update"] * 2
 
 
 def test_rnd_standardises_a_rollout_with_statistics_that_include_it(monkeypatch, tmp_path):

@@ -28,6 +28,7 @@ import carry_runs  # noqa: E402
 import plots  # noqa: E402
 import run_grid  # noqa: E402
 import tables  # noqa: E402
+from test_tooling import write_grid  # noqa: E402
 
 MINIGRID = [pc, pb, pr, prnd, pride, picm]
 SMALL = ["--env", "MiniGrid-Empty-5x5-v0", "--num-envs", "2", "--num-steps", "32", "--num-minibatches", "2",
@@ -164,15 +165,9 @@ def test_an_interrupted_run_is_not_evaluated(tmp_path, monkeypatch):
 
 
 # --- benchmarks --------------------------------------------------------------------------------
-def write_grid(tmp_path, experiments, name="g"):
-    path = tmp_path / f"{name}.json"
-    path.write_text(json.dumps({"name": name, "experiments": experiments}))
-    return str(path)
-
-
 def test_index_equal_to_the_number_of_runs_is_one_line(tmp_path, capsys):
     grid = write_grid(tmp_path, [{"label": "a", "script": "ppo_counts.py", "flags": [],
-                                  "envs": {"MiniGrid-Empty-5x5-v0": 256}, "seeds": [1, 2]}])
+                                  "envs": {"MiniGrid-Empty-5x5-v0": 256}, "seeds": [1, 2]}], "g")
     assert run_grid.main([grid, "--index", "2", "--dry-run"]) == 2
     assert "out of range" in capsys.readouterr().err
 
@@ -216,7 +211,7 @@ def test_a_grids_own_torch_threads_are_kept(tmp_path):
 def test_lowest_after_optimal_includes_the_row_at_the_crossing(tmp_path):
     env = "MiniGrid-KeyCorridorS3R3-v0"
     grid = write_grid(tmp_path, [{"label": "a", "script": "ppo_counts.py", "flags": [], "envs": {env: 1000},
-                                  "seeds": [1]}])
+                                  "seeds": [1]}], "g")
     run = tmp_path / "runs" / "g" / "a" / f"{env}__seed1"
     run.mkdir(parents=True)
     (run / "summary.json").write_text(json.dumps({"frames_to_optimal": 200, "frames_to_95_optimal": 100,
@@ -251,7 +246,7 @@ def test_a_curve_keeps_its_last_point():
 def test_curves_hold_a_run_stopped_at_the_optimal_return(tmp_path, monkeypatch):
     env = "MiniGrid-MultiRoom-N7-S4-v0"
     grid = write_grid(tmp_path, [{"label": "a", "script": "ppo_counts.py", "flags": [], "envs": {env: 1e6},
-                                  "seeds": [1, 2]}])
+                                  "seeds": [1, 2]}], "g")
     for seed in (1, 2):
         run = tmp_path / "runs" / "g" / "a" / f"{env}__seed{seed}"
         run.mkdir(parents=True)
