@@ -886,7 +886,8 @@ SETUP3_THINGS = {("22", "2018"): (1040.0, -466.0, 180), ("10", "9001"): (656.0, 
 
 def read_wad(path):
     """The lumps of a WAD as a list of (name, bytes), in directory order."""
-    data = open(path, "rb").read()
+    with open(path, "rb") as f:
+        data = f.read()
     count, offset = struct.unpack_from("<4xii", data)
     lumps = []
     for i in range(count):
@@ -1258,7 +1259,8 @@ def tracker_summary(trackers):
     out = {}
     for k, tr in enumerate(trackers):
         out[AGENTS[k]] = {"episodes": tr.episodes, "games": tr.games, "success_rate": tr.success_rate(),
-                          "steps_to_goal": tr.steps_to_goal(), "episodes_to_90_success": tr.episodes_to_90}
+                          "game_success_rate": tr.game_success_rate(), "steps_to_goal": tr.steps_to_goal(),
+                          "episodes_to_90_success": tr.episodes_to_90}
     out["skilled"].update({"success_rate_opt": trackers[0].opt_rate(),
                            "episodes_to_80_success_opt": trackers[0].episodes_to_80_opt})
     return out
@@ -1421,7 +1423,7 @@ class RunLogger:
 
 def open_run(args):
     """Seeds python, numpy and torch and sets the torch threads; returns the run's folder (the
-    checkpoint's with --resume; a new one gets config.json)."""
+    checkpoint's with --resume) with config.json, this launch's options."""
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
@@ -1429,10 +1431,11 @@ def open_run(args):
         torch.set_num_threads(args.torch_threads)
     torch.distributions.Distribution.set_default_validate_args(False)  # checks cost on every rollout step
     if args.resume:
-        return os.path.dirname(args.resume)
-    default = f"setup{args.setup}_{args.spawn}__{args.config}__{args.seed}__{int(time.time())}"
-    run_dir = os.path.join("runs", args.run_name or default)
-    os.makedirs(run_dir, exist_ok=True)
+        run_dir = os.path.dirname(args.resume)
+    else:
+        default = f"setup{args.setup}_{args.spawn}__{args.config}__{args.seed}__{int(time.time())}"
+        run_dir = os.path.join("runs", args.run_name or default)
+        os.makedirs(run_dir, exist_ok=True)
     with open(os.path.join(run_dir, "config.json"), "w") as f:
         json.dump(vars(args), f, indent=2)
     return run_dir
