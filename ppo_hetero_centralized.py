@@ -1432,6 +1432,8 @@ def open_run(args):
     torch.distributions.Distribution.set_default_validate_args(False)  # checks cost on every rollout step
     if args.resume:
         run_dir = os.path.dirname(args.resume)
+        if os.path.exists(os.path.join(run_dir, "summary.json")):  # a finished run, resumed, runs again
+            os.remove(os.path.join(run_dir, "summary.json"))
     else:
         default = f"setup{args.setup}_{args.spawn}__{args.config}__{args.seed}__{int(time.time())}"
         run_dir = os.path.join("runs", args.run_name or default)

@@ -763,6 +763,8 @@ def open_run(args):
                 raise ConfigError(f"--resume: the checkpoint has {key}={saved!r}, this run "
                                   f"{getattr(args, key)!r} (a resume may change only run-management options)")
         run_dir = os.path.dirname(os.path.abspath(args.resume))
+        if os.path.exists(os.path.join(run_dir, "summary.json")):  # a finished run, resumed, runs again
+            os.remove(os.path.join(run_dir, "summary.json"))
     else:
         run_name = args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
         run_dir = os.path.join("runs", run_name)

@@ -239,12 +239,14 @@ def test_runs_of_two_seeds_started_together_get_their_own_folders(tmp_path, monk
 
 def test_a_resume_writes_its_own_config(tmp_path, monkeypatch):
     """config.json says what this launch runs with: a resume that extends --total-episodes (as
-    table33_runs.sh does) rewrites it in the checkpoint's folder."""
+    table33_runs.sh does) rewrites it in the checkpoint's folder, and drops a finished run's summary."""
     monkeypatch.setattr(torch, "set_num_threads", lambda n: None)
     path = _checkpoint_of(tmp_path, setup=3, total_episodes=100)
     (tmp_path / "config.json").write_text(json.dumps({"total_episodes": 100}))
+    (tmp_path / "summary.json").write_text(json.dumps({"interrupted": False}))  # it had finished
     run_dir = ph.open_run(ph.resolve_args(ph.Args(setup=3, total_episodes=6000, resume=path)))
     assert run_dir == str(tmp_path)
+    assert not (tmp_path / "summary.json").exists()  # table33.py reads it as running again
     config = json.loads((tmp_path / "config.json").read_text())
     assert config["total_episodes"] == 6000 and config["resume"] == path
 

@@ -154,6 +154,20 @@ def test_a_resume_writes_its_own_config(tmp_path, monkeypatch):
     assert config["total_timesteps"] == 256 and config["resume"] == "runs/c/checkpoint.pt"
 
 
+def test_a_resumed_run_reads_as_running_until_it_writes_its_summary(tmp_path, monkeypatch):
+    """A finished run resumed to a larger budget drops its old summary.json (interrupted: false), so
+    that run_grid and tables.py do not take it for finished while it trains on, or once it is killed."""
+    monkeypatch.chdir(tmp_path)
+    run_main(pc, SMALL + ["--run-name", "c", "--save-model"])
+    summary = tmp_path / "runs" / "c" / "summary.json"
+    assert summary.exists()
+    seen, real_log = [], pc.Run.log
+    monkeypatch.setattr(pc.Run, "log", lambda run, *a: (seen.append(summary.exists()), real_log(run, *a)))
+    s = run_main(pc, SMALL + ["--total-timesteps", "256", "--resume", "runs/c/checkpoint.pt"])
+    assert seen == [False, False] and s["global_step"] == 256
+    assert json.loads(summary.read_text())["global_step"] == 256
+
+
 def test_an_interrupted_run_is_not_evaluated(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     called = []
