@@ -40,6 +40,7 @@ import struct
 import sys
 import time
 from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Literal, Optional
 
@@ -106,6 +107,7 @@ class Args:
     seed: int = 1  # seed of python, numpy, torch and the games (game i of agent k: seed + 10000 (k N + i))
     torch_threads: int = 1  # 1 holds up on a shared machine; 2 is faster on an idle one (docs)
     bf16: bool = False  # conv trunks in bfloat16 autocast (faster on CPUs with AMX)
+    critic_thread: bool = True  # the critic learns in a second thread beside the actors (same numbers)
     track: bool = False  # if toggled, the run is tracked with wandb (works with WANDB_MODE=offline)
     wandb_project_name: str = "im-sample-efficiency"  # the wandb project name
     wandb_entity: Optional[str] = None  # the entity (team) of the wandb project
@@ -450,10 +452,8 @@ def rollout_values(critic, actor, b, last_obs, last_start, agent_id):
     return v_ext.numpy(), v_int.numpy(), next_ext.numpy(), next_int.numpy(), end_state
 
 
-def ppo_update(actor, actor_opt, critic, critic_opt, b, args, agent_id):
-    """PPO on one agent's rollout (one minibatch, as the thesis): the clipped surrogate with an
-    entropy bonus for its actor, and the critic's MSE on both heads, on V (independent) or on
-    Q(s_t, a_t) (Eq. 3.4). A recurrent critic replays the sequences from the rollout's first LSTM state."""
+def actor_update(actor, actor_opt, b, args, agent_id):
+    """PPO's clipped surrogate with an entropy bonus on one agent's rollout (one minibatch, as the thesis)."""
     T, N = b["act"].shape
     obs = torch.as_tensor(b["obs"]).reshape(T * N, 4, 42, 42)
     act = torch.as_tensor(b["act"]).reshape(-1)
@@ -461,26 +461,34 @@ def ppo_update(actor, actor_opt, critic, critic_opt, b, args, agent_id):
     adv = torch.as_tensor(b["adv"]).reshape(-1)
     if args.norm_adv:  # why off: in a batch without a success it would blow beta * A_int up to unit scale
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-    ret_ext, ret_int = torch.as_tensor(b["ret_ext"]).reshape(-1), torch.as_tensor(b["ret_int"]).reshape(-1)
-    name = AGENTS[agent_id]
     for _ in range(args.update_epochs):
         dist = torch.distributions.Categorical(logits=actor(obs))
         logp = dist.log_prob(act)
         ratio = (logp - old_logp).exp()
         pg_loss = torch.max(-adv * ratio, -adv * ratio.clamp(1 - args.clip_coef, 1 + args.clip_coef)).mean()
         entropy = dist.entropy().mean()
-        actor_loss = pg_loss - args.ent_coef * entropy
         actor_opt.zero_grad()
-        actor_loss.backward()
+        (pg_loss - args.ent_coef * entropy).backward()
         nn.utils.clip_grad_norm_(actor.parameters(), args.max_grad_norm)
         actor_opt.step()
+    kl = ((ratio - 1) - (logp - old_logp)).detach().mean().item()  # the approximate KL, as CleanRL's
+    n = AGENTS[agent_id]
+    return {f"{n}/policy_loss": pg_loss.item(), f"{n}/entropy": entropy.item(), f"{n}/approx_kl": kl}
 
-        if critic.recurrent:  # fed the actions taken, a_t
+
+def critic_update(critic, critic_opt, b, args, agent_id):
+    """The critic's MSE on both heads on one agent's rollout, on V (independent) or Q(s_t, a_t) (Eq. 3.4);
+    a recurrent critic replays the sequences, fed the actions taken a_t, from the first LSTM state."""
+    T, N = b["act"].shape
+    act = torch.as_tensor(b["act"]).reshape(-1)
+    ret_ext, ret_int = torch.as_tensor(b["ret_ext"]).reshape(-1), torch.as_tensor(b["ret_int"]).reshape(-1)
+    for _ in range(args.update_epochs):
+        if critic.recurrent:
             e, i, _ = critic(torch.as_tensor(b["obs"]), torch.as_tensor(b["act"]), agent_id,
                              torch.as_tensor(b["start"]), b["lstm0"])
             e, i = e.reshape(T * N, -1), i.reshape(T * N, -1)
         else:
-            e, i, _ = critic(obs)
+            e, i, _ = critic(torch.as_tensor(b["obs"]).reshape(T * N, 4, 42, 42))
         if critic.kind == "independent":
             pred_ext, pred_int = e[:, 0], i[:, 0]
         else:
@@ -491,10 +499,7 @@ def ppo_update(actor, actor_opt, critic, critic_opt, b, args, agent_id):
         value_loss.backward()
         nn.utils.clip_grad_norm_(critic.parameters(), args.max_grad_norm)
         critic_opt.step()
-    with torch.no_grad():
-        approx_kl = ((ratio - 1) - (logp - old_logp)).mean().item()
-    return {f"{name}/policy_loss": pg_loss.item(), f"{name}/value_loss": value_loss.item(),
-            f"{name}/entropy": entropy.item(), f"{name}/approx_kl": approx_kl}
+    return {f"{AGENTS[agent_id]}/value_loss": value_loss.item()}
 
 
 # Training ----------------------------------------------------------------------------------------
@@ -560,6 +565,7 @@ def train(args):  # args arrive resolved (resolve_args): the preset and the setu
     ep_len = [np.zeros(N, np.int64) for _ in AGENTS]
     ep_shortcut = [np.zeros(N, bool) for _ in AGENTS]
     clock = {"start_step": global_step, "start": time.time(), "rollout": 0.0, "learn": 0.0}
+    critic_thread = ThreadPoolExecutor(1) if args.critic_thread else None
 
     def done_training():
         eps = min(t.episodes for t in trackers)
@@ -655,9 +661,16 @@ def train(args):  # args arrive resolved (resolve_args): the preset and the setu
         if update % args.map_interval == 0 or update == 1:  # Fig. 3.1b's map: both networks on both buffers
             maps.add_value_differences(actors, critics, buf)
 
-        # PPO: each actor on its own data; the critic on each agent's batch in turn ----------------
+        # PPO: each actor on its own data; the critic on each agent's batch in turn (a centralized one
+        # on agent 0's, then 1's). Given the advantages the two are independent, so the critic learns in
+        # a second thread (torch's ops release the GIL; a core each), to the same numbers ---------------
+        def learn_critics():
+            return [critic_update(critics[k], critic_opts[k], buf[k], args, k) for k in range(2)]
+        critic_job = critic_thread.submit(learn_critics) if critic_thread else None
         for k in range(2):
-            logs.update(ppo_update(actors[k], actor_opts[k], critics[k], critic_opts[k], buf[k], args, k))
+            logs.update(actor_update(actors[k], actor_opts[k], buf[k], args, k))
+        for critic_logs in critic_job.result() if critic_job else learn_critics():
+            logs.update(critic_logs)
         if rnd is not None:  # RND learns once per iteration (centralized: both agents' frames in one step)
             frames = [buf[k]["frames"].reshape(T * N, 1, 42, 42) for k in range(2)]
             losses = rnd.update(frames, args.max_grad_norm)
@@ -1107,7 +1120,8 @@ class ConfigError(Exception):
 RUN_OPTIONS = (  # what a --resume may change
     "total_episodes", "total_timesteps", "resume", "run_name", "exp_name", "save_model",
     "checkpoint_interval", "progress_interval", "map_interval", "capture_video", "save_images", "track",
-    "wandb_project_name", "wandb_entity", "torch_threads", "map_dir", "bf16")  # bf16: AMX or not
+    "wandb_project_name", "wandb_entity", "torch_threads", "map_dir", "critic_thread",
+    "bf16")  # bf16: AMX or not
 
 
 def resolve_args(args):

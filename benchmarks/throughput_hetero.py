@@ -6,16 +6,19 @@
 Measures, in total agent steps/s (both agents together):
 - raw: both agents' games as the script builds them (Setup 3 defaults: 3 games each, frame
   skip 4, 42x42 frames, 4 stacked), random actions, no learning;
-- train: the script with its Setup 3 defaults, and with --bf16, as a subprocess (its
-  summary.json: SPS and how the wall time splits between the rollout and the learning);
-- train beside a busy process: the defaults while one single-threaded Python loop spins on this
-  machine (a shared machine; the issue asks for at least 45% of the idle figure);
-- PPO update alone: both agents' `ppo_update` on random rollouts, timed: what this
-  implementation's update costs per agent step (float32 and --bf16).
-It prints the ratios training / raw stepping and shared / idle. (An earlier version printed a
-"bound" for any implementation from the float32 matmul peak; bf16 on AMX and the games' idle
-handoffs made it wrong, so it is gone.) Repeats alternate between the measurements and medians
-are printed. The first seconds of a training run (building the maps, starting 6 games) count
+- train: the script with its Setup 3 defaults, with --no-critic-thread (the critic learns after
+  the actors, in the training thread) and with --bf16, as a subprocess (its summary.json: SPS and
+  how the wall time splits between the rollout and the learning);
+- train beside a busy process: the defaults and --no-critic-thread while one single-threaded
+  Python loop spins on this machine (a shared machine; the issue asks for at least 45% of the
+  idle figure);
+- PPO update alone: both agents' actor_update and critic_update on random rollouts, timed: what
+  this implementation's update costs per agent step (float32 with and without the critic's
+  thread, and --bf16).
+It prints the ratios training / raw stepping, shared / idle and with / without the critic's
+thread. (An earlier version printed a "bound" for any implementation from the float32 matmul
+peak; bf16 on AMX and the games' idle handoffs made it wrong, so it is gone.) Repeats alternate
+between the measurements and medians are printed. The first seconds of a training run (building the maps, starting 6 games) count
 too, as they do for a user. Run it on an idle machine.
 """
 import argparse
@@ -69,9 +72,12 @@ def random_rollouts(args, critic):
     return out
 
 
-def update_sps(bf16, repeats=5):
-    """Agent steps/s of the PPO update alone: both agents' ppo_update (4 epochs of the actor and
-    the UVFA critic on a rollout of 50 x 3 states each) on random data, timed."""
+def update_sps(bf16, repeats=5, critic_thread=True):
+    """Agent steps/s of the PPO update alone: both agents' actor_update and the UVFA critic's
+    critic_update (4 epochs each on a rollout of 50 x 3 states per agent) on random data, timed;
+    the critic in a second thread as the script's default, or after the actors."""
+    from concurrent.futures import ThreadPoolExecutor
+
     import torch
 
     sys.path.insert(0, ROOT)
@@ -85,13 +91,21 @@ def update_sps(bf16, repeats=5):
     for b in random_rollouts(args, critic):
         actor = ph.Actor(b["n"], bf16)
         agents.append((actor, torch.optim.Adam(actor.parameters(), lr=args.learning_rate, eps=args.adam_eps), b))
+
+    def learn_critic():
+        for k, (_, _, b) in enumerate(agents):
+            ph.critic_update(critic, critic_opt, b, args, k)
+
     times = []
     warmup = 1 if repeats > 1 else 0  # the first one warms up (not in a one-repeat smoke check)
-    for _ in range(repeats + warmup):
-        start = time.perf_counter()
-        for k, (actor, actor_opt, b) in enumerate(agents):
-            ph.ppo_update(actor, actor_opt, critic, critic_opt, b, args, k)
-        times.append(time.perf_counter() - start)
+    with ThreadPoolExecutor(1) as pool:
+        for _ in range(repeats + warmup):
+            start = time.perf_counter()
+            job = pool.submit(learn_critic) if critic_thread else None
+            for k, (actor, actor_opt, b) in enumerate(agents):
+                ph.actor_update(actor, actor_opt, b, args, k)
+            job.result() if job else learn_critic()
+            times.append(time.perf_counter() - start)
     return 2 * T * N / statistics.median(times[warmup:])
 
 
@@ -130,16 +144,19 @@ def main():
         a.steps, a.raw_steps, a.repeats = 50, 100, 1  # 50: one rollout, one update
     if a.steps <= 0 or a.raw_steps <= 0 or a.repeats <= 0:
         p.error("--steps, --raw-steps and --repeats must be positive")
-    rows = {"raw (random actions)": [], "train (defaults)": [], "train --bf16": [],
+    rows = {"raw (random actions)": [], "train (defaults)": [], "train --no-critic-thread": [], "train --bf16": [],
             "train (defaults), one busy process beside it": [],
-            "PPO update alone": [], "PPO update alone, --bf16": []}
+            "train --no-critic-thread, one busy process beside it": [],
+            "PPO update alone": [], "PPO update alone, --no-critic-thread": [], "PPO update alone, --bf16": []}
     learn_frac = {name: [] for name in rows if name.startswith("train")}
-    trains = (("train (defaults)", (), False), ("train --bf16", ("--bf16",), False),
-              ("train (defaults), one busy process beside it", (), True))
+    trains = (("train (defaults)", (), False), ("train --no-critic-thread", ("--no-critic-thread",), False),
+              ("train --bf16", ("--bf16",), False), ("train (defaults), one busy process beside it", (), True),
+              ("train --no-critic-thread, one busy process beside it", ("--no-critic-thread",), True))
     with tempfile.TemporaryDirectory() as map_dir:
         for _ in range(a.repeats):
             rows["raw (random actions)"].append(raw_sps(a.raw_steps, map_dir))
             rows["PPO update alone"].append(update_sps(False, 1 if a.quick else 5))
+            rows["PPO update alone, --no-critic-thread"].append(update_sps(False, 1 if a.quick else 5, False))
             rows["PPO update alone, --bf16"].append(update_sps(True, 1 if a.quick else 5))
             for name, extra, busy in trains:
                 sps, frac = train(a.steps, map_dir, extra, busy)
@@ -153,7 +170,8 @@ def main():
         frac = f"{statistics.median(learn_frac[name]):.0%}" if name in learn_frac else "-"
         print(f"| {name} | {m:,.0f} | {frac} |")
     ratios = {"train / raw": medians["train (defaults)"] / medians["raw (random actions)"],
-              "shared / idle": medians["train (defaults), one busy process beside it"] / medians["train (defaults)"]}
+              "shared / idle": medians["train (defaults), one busy process beside it"] / medians["train (defaults)"],
+              "critic thread / none": medians["train (defaults)"] / medians["train --no-critic-thread"]}
     print("ratios: " + ", ".join(f"{k} {v:.2f}" for k, v in ratios.items()))
     if a.json:
         with open(a.json, "w") as f:

@@ -30,8 +30,9 @@ def test_hetero_throughput_quick(tmp_path):
                           "--json", str(tmp_path / "t.json")], cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr
     assert f"{os.cpu_count()} cores" in out.stdout
-    for name in ["raw (random actions)", "train (defaults)", "train --bf16",
-                 "train (defaults), one busy process beside it", "PPO update alone", "PPO update alone, --bf16"]:
+    for name in ["raw (random actions)", "train (defaults)", "train --no-critic-thread", "train --bf16",
+                 "train (defaults), one busy process beside it", "train --no-critic-thread, one busy process beside it",
+                 "PPO update alone", "PPO update alone, --no-critic-thread", "PPO update alone, --bf16"]:
         m = re.search(re.escape(f"| {name} | ") + r"([\d,]+) \|", out.stdout)
         assert m and float(m.group(1).replace(",", "")) > 0, out.stdout
     import json
@@ -41,7 +42,10 @@ def test_hetero_throughput_quick(tmp_path):
     assert saved["ratios"]["train / raw"] == pytest.approx(m["train (defaults)"] / m["raw (random actions)"])
     assert saved["ratios"]["shared / idle"] == pytest.approx(
         m["train (defaults), one busy process beside it"] / m["train (defaults)"])
-    assert re.search(r"ratios: train / raw [\d.]+, shared / idle [\d.]+", out.stdout), out.stdout
+    assert saved["ratios"]["critic thread / none"] == pytest.approx(
+        m["train (defaults)"] / m["train --no-critic-thread"])
+    assert re.search(r"ratios: train / raw [\d.]+, shared / idle [\d.]+, critic thread / none [\d.]+",
+                     out.stdout), out.stdout
     assert "bound" not in out.stdout
 
 

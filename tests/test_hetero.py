@@ -335,12 +335,18 @@ def _update_batch(actor, T=4, N=2, ratio=1.0, adv=None, seed=0, n_actions=5):
             "adv": adv, "ret_ext": np.full((T, N), 0.7, np.float32), "ret_int": np.full((T, N), -0.4, np.float32)}
 
 
+def ppo_update(actor, actor_opt, critic, critic_opt, b, args, agent_id):
+    """The script's PPO update on one agent's batch: its actor's half and its critic's, the logs of both."""
+    return {**ph.actor_update(actor, actor_opt, b, args, agent_id),
+            **ph.critic_update(critic, critic_opt, b, args, agent_id)}
+
+
 @pytest.mark.parametrize("norm_adv", [False, True])
 def test_ppo_update_uses_the_advantages_as_they_are_unless_norm_adv(norm_adv):
     args = ph.resolve_args(ph.Args(update_epochs=1, norm_adv=norm_adv))
     actor, critic = ph.Actor(5), ph.Critic("centralized")
     b = _update_batch(actor, ratio=1.5, adv=np.array([[0.5, 0.0], [0.0, 0.1], [0.0, 0.0], [1.0, -0.2]], np.float32))
-    logs = ph.ppo_update(actor, torch.optim.Adam(actor.parameters()), critic, torch.optim.Adam(critic.parameters()),
+    logs = ppo_update(actor, torch.optim.Adam(actor.parameters()), critic, torch.optim.Adam(critic.parameters()),
                          b, args, 0)
     # first epoch: ratio 1.5 for every sample, clipped to 1.2 where A > 0, so the loss depends on the
     # advantages' scale as well as their centre: mean over samples of max(-1.5 A, -1.2 A)
@@ -409,7 +415,7 @@ def test_sigterm_stops_after_the_update_and_writes_a_checkpoint(tmp_path, monkey
     import signal
     monkeypatch.chdir(tmp_path)
     calls = []
-    real = ph.ppo_update
+    real = ph.actor_update
 
     def update_then_signal(*a, **k):
         calls.append(1)
@@ -417,7 +423,7 @@ def test_sigterm_stops_after_the_update_and_writes_a_checkpoint(tmp_path, monkey
             os.kill(os.getpid(), signal.SIGTERM)
         return real(*a, **k)
 
-    monkeypatch.setattr(ph, "ppo_update", update_then_signal)
+    monkeypatch.setattr(ph, "actor_update", update_then_signal)
     argv = [a if a != "32" else "1600" for a in TINY] + ["--map-dir", str(tmp_path / "maps"), "--run-name", "s"]
     summary = run_main(ph, argv)
     assert summary["interrupted"] and summary["updates"] == 1
@@ -636,6 +642,32 @@ def test_gae_lambda_by_hand():
     assert adv[:, 0] == pytest.approx([a0, a1, a2], abs=1e-6)
 
 
+@pytest.mark.parametrize("config", ["CC_CC_sh_action_filter", "IC_IC"])
+def test_the_critic_learns_in_a_second_thread_to_the_same_numbers(config, tmp_path, monkeypatch):
+    # the default runs critic_update beside the actors; given the advantages the two are independent,
+    # so the metrics (losses, values, rewards) are those of the critic learning after the actors
+    import threading
+    monkeypatch.chdir(tmp_path)
+    real, where = ph.critic_update, []
+
+    def critic_update(critic, critic_opt, b, args, agent_id):
+        where.append((threading.current_thread() is threading.main_thread(), agent_id))
+        return real(critic, critic_opt, b, args, agent_id)
+
+    monkeypatch.setattr(ph, "critic_update", critic_update)
+    rows, seen = {}, {}
+    for name, flags in (("default", []), ("off", ["--no-critic-thread"])):
+        where.clear()
+        run_main(ph, TINY + ["--config", config, "--map-dir", str(tmp_path / "maps"), "--run-name", name] + flags)
+        text = (tmp_path / "runs" / name / "metrics.jsonl").read_text().splitlines()
+        rows[name] = [{k: v for k, v in json.loads(line).items() if k != "charts/SPS"} for line in text]
+        seen[name] = list(where)
+    assert seen["default"] == [(False, 0), (False, 1)] * 2  # 2 updates: agent 0's batch, then agent 1's
+    assert seen["off"] == [(True, 0), (True, 1)] * 2
+    assert json.dumps(rows["default"]) == json.dumps(rows["off"])  # to the bit (NaN too)
+    assert {"skilled/value_loss", "non_skilled/value_loss", "skilled/policy_loss"} <= rows["default"][-1].keys()
+
+
 @pytest.mark.parametrize("clip_coef", [0.2, 0.6])
 def test_ppo_clip_coef_by_hand(clip_coef):
     # ratio 1.5 for every sample: with clip 0.2 the surrogate takes 1.2 A where A > 0 and 1.5 A where
@@ -643,7 +675,7 @@ def test_ppo_clip_coef_by_hand(clip_coef):
     actor, critic = ph.Actor(5), ph.Critic("centralized")
     b = _update_batch(actor, ratio=1.5)
     args = ph.resolve_args(ph.Args(update_epochs=1, clip_coef=clip_coef))
-    logs = ph.ppo_update(actor, torch.optim.Adam(actor.parameters()), critic, torch.optim.Adam(critic.parameters()),
+    logs = ppo_update(actor, torch.optim.Adam(actor.parameters()), critic, torch.optim.Adam(critic.parameters()),
                          b, args, 0)
     a = b["adv"].reshape(-1)
     if clip_coef == 0.2:
@@ -659,7 +691,7 @@ def test_ppo_ent_coef_is_the_only_actor_signal_when_advantages_are_zero(ent_coef
     b = _update_batch(actor, adv=np.zeros((4, 2), np.float32), n_actions=4)
     before = [p.detach().clone() for p in actor.parameters()]
     args = ph.resolve_args(ph.Args(update_epochs=2, ent_coef=ent_coef, learning_rate=1e-3))
-    logs = ph.ppo_update(actor, torch.optim.Adam(actor.parameters(), lr=1e-3), critic,
+    logs = ppo_update(actor, torch.optim.Adam(actor.parameters(), lr=1e-3), critic,
                          torch.optim.Adam(critic.parameters()), b, args, 1)
     moved = any(not torch.equal(p0, p) for p0, p in zip(before, actor.parameters()))
     assert moved == (ent_coef > 0)
@@ -690,7 +722,7 @@ def test_ppo_max_grad_norm_clips_actor_and_critic():
     norms = {}
     for limit in (1e6, 0.05):
         a_opt, c_opt = _RecordingSGD(actor.parameters(), lr=0.0), _RecordingSGD(critic.parameters(), lr=0.0)
-        ph.ppo_update(actor, a_opt, critic, c_opt, b, ph.resolve_args(ph.Args(update_epochs=1, max_grad_norm=limit)), 0)
+        ppo_update(actor, a_opt, critic, c_opt, b, ph.resolve_args(ph.Args(update_epochs=1, max_grad_norm=limit)), 0)
         norms[limit] = (a_opt.norms[0], c_opt.norms[0])
     assert min(norms[1e6]) > 0.05  # unclipped, both are larger than the limit ...
     assert norms[0.05] == pytest.approx((0.05, 0.05), rel=1e-3)  # ... and clipped to it
@@ -707,7 +739,7 @@ def test_critic_loss_is_on_v_or_on_q_of_the_taken_action(kind):
     col = torch.zeros_like(act) if kind == "independent" else act
     pe, pi = e.gather(1, col[:, None])[:, 0], i.gather(1, col[:, None])[:, 0]
     expected = 0.5 * (((pe - 0.7) ** 2).mean() + ((pi + 0.4) ** 2).mean()).item()
-    logs = ph.ppo_update(actor, torch.optim.Adam(actor.parameters()), critic, torch.optim.Adam(critic.parameters()),
+    logs = ppo_update(actor, torch.optim.Adam(actor.parameters()), critic, torch.optim.Adam(critic.parameters()),
                          b, ph.resolve_args(ph.Args(update_epochs=1)), 0)
     assert logs["skilled/value_loss"] == pytest.approx(expected, rel=1e-5)
 
@@ -729,7 +761,7 @@ def test_a_recurrent_critics_loss_is_on_the_sequence_fed_a_t(kind):
     col = torch.zeros(8, dtype=torch.long) if kind == "independent" else act.reshape(-1)
     pe, pi = e.gather(1, col[:, None])[:, 0], i.gather(1, col[:, None])[:, 0]
     expected = 0.5 * (((pe - 0.7) ** 2).mean() + ((pi + 0.4) ** 2).mean()).item()
-    logs = ph.ppo_update(actor, torch.optim.Adam(actor.parameters()), critic, torch.optim.Adam(critic.parameters()),
+    logs = ppo_update(actor, torch.optim.Adam(actor.parameters()), critic, torch.optim.Adam(critic.parameters()),
                          b, ph.resolve_args(ph.Args(update_epochs=1)), 0)
     assert logs["skilled/value_loss"] == pytest.approx(expected, rel=1e-5)
 

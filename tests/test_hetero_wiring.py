@@ -55,19 +55,23 @@ class Run:
 
         monkeypatch.setattr(ph, "make_agent_envs", make_agent_envs)
         monkeypatch.setattr(ph, "map_path", lambda args: str(tmp_path / "no.wad"))
-        self.batches = []  # per update, per agent: the batch and the networks as they collected it
-        real_update = ph.ppo_update
+        # what reached the update, per call: the batch and the networks as they collected it. The
+        # critic may learn in a second thread: actor_update and critic_update are recorded apart
+        actor_calls, critic_calls = [], []
+        real_actor_update, real_critic_update = ph.actor_update, ph.critic_update
 
-        def update(actor, actor_opt, critic, critic_opt, b, args, agent_id):
-            if agent_id == 0:
-                self.batches.append({})
-            now = self.batches[-1]
-            shared = [rec["critic"] for rec in now.values() if rec["critic_id"] == id(critic)]
-            now[agent_id] = {"b": copy.deepcopy(b), "actor": copy.deepcopy(actor), "critic_id": id(critic),
-                             "critic": shared[0] if shared else copy.deepcopy(critic)}  # before any update
-            return real_update(actor, actor_opt, critic, critic_opt, b, args, agent_id)
+        def actor_update(actor, actor_opt, b, args, agent_id):
+            actor_calls.append({"b": copy.deepcopy(b), "actor": copy.deepcopy(actor)})
+            return real_actor_update(actor, actor_opt, b, args, agent_id)
 
-        monkeypatch.setattr(ph, "ppo_update", update)
+        def critic_update(critic, critic_opt, b, args, agent_id):
+            same = agent_id == 1 and critic_calls[-1]["critic_id"] == id(critic)
+            critic_calls.append({"critic_id": id(critic),  # before any update of this iteration
+                                 "critic": critic_calls[-1]["critic"] if same else copy.deepcopy(critic)})
+            return real_critic_update(critic, critic_opt, b, args, agent_id)
+
+        monkeypatch.setattr(ph, "actor_update", actor_update)
+        monkeypatch.setattr(ph, "critic_update", critic_update)
         self.keys = []
         real_step = ph.CountCuriosity.step
 
@@ -89,6 +93,9 @@ class Run:
                                             run_name="w", progress_interval=1e6, save_images=False,
                                             torch_threads=1, **kw))
         self.summary = ph.train(self.args)
+        assert len(actor_calls) == len(critic_calls)
+        self.batches = [{k: {**actor_calls[u + k], **critic_calls[u + k]} for k in range(2)}  # per update
+                        for u in range(0, len(actor_calls), 2)]
         self.lines = [doom_timeline(g, U * T + 1) for g in (GAME0, GAME1)]
 
     def field(self, j, u):
