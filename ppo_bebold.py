@@ -588,7 +588,8 @@ def open_run(args):
     """The run's folder (new, or the checkpoint's with --resume) and the checkpoint (or None)."""
     ckpt = load_checkpoint(args.resume) if args.resume else None
     if ckpt is not None:  # the restored optimizers, buffers and tracker hold the old setup: it must match
-        if set(ckpt["args"]) != set(vars(args)):
+        run_options = set(RUN_OPTIONS)  # a checkpoint of an older version may lack a newer one
+        if set(ckpt["args"]) - run_options != set(vars(args)) - run_options:
             raise ConfigError(f"--resume: {args.resume} holds other options than this script's (written by "
                               "another script, or another version of this one?)")
         # F, the frame budget, is part of the setup where the lr decay or Eq. 4.7's beta_t reads it

@@ -1170,7 +1170,8 @@ def resolve_args(args):
         if not os.path.isfile(args.resume):
             raise ConfigError(f"--resume: no checkpoint at {args.resume}")
         saved = load_checkpoint(args.resume)["args"]
-        if set(saved) != set(vars(args)):
+        run_options = set(RUN_OPTIONS)  # a checkpoint of an older version may lack a newer one
+        if set(saved) - run_options != set(vars(args)) - run_options:
             raise ConfigError(f"--resume: {args.resume} holds other options than this script's (written by "
                               "another script, or another version of this one?)")
         for name in saved:  # the restored optimizers and trackers hold the old setup: it must match

@@ -308,6 +308,26 @@ def test_a_resume_from_another_scripts_checkpoint_is_one_line(module, tmp_path, 
 
 
 @pytest.mark.parametrize("module", [pc, ph], ids=lambda m: m.__name__)
+def test_a_checkpoint_without_a_newer_run_option_resumes(module, tmp_path, monkeypatch, capsys):
+    # a run option added since the checkpoint was written (e.g. the hetero script's --critic-thread)
+    # takes this launch's value; an option of the run's setup missing means another script or version
+    monkeypatch.chdir(tmp_path)
+    path = checkpoint_of(module, tmp_path)
+    argv = (HETERO + ["--map-dir", str(tmp_path / "maps")]) if module is ph else SMALL + EXTRA[module]
+    budget = ["--total-timesteps", "32" if module is ph else "256"]
+    for missing in ("torch_threads", "learning_rate"):
+        state = torch.load(path, weights_only=True)
+        del state["args"][missing]
+        torch.save(state, tmp_path / f"no_{missing}.pt")
+    capsys.readouterr()
+    assert run_main(module, argv + ["--resume", str(tmp_path / "no_learning_rate.pt")] + budget) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "another script, or another version" in err[0], err
+    summary = run_main(module, argv + ["--resume", str(tmp_path / "no_torch_threads.pt")] + budget)
+    assert isinstance(summary, dict) and summary["global_step"] == int(budget[1])
+
+
+@pytest.mark.parametrize("module", [pc, ph], ids=lambda m: m.__name__)
 def test_a_sigterm_while_the_summary_is_written_does_not_kill_the_run(module, tmp_path, monkeypatch):
     """run_grid --stop-at-optimal signals a run when it reads the optimal line, which can be during
     the run's last steps: the run's own handler must still be in place then (the default kills)."""
