@@ -105,7 +105,7 @@ class Args:
     exp_name: str = os.path.basename(__file__)[: -len(".py")]  # the experiment's name (part of the run name)
     run_name: Optional[str] = None  # folder under runs/; default setup{S}_{spawn}__{config}__{seed}__{time}
     seed: int = 1  # seed of python, numpy, torch and the games (game i of agent k: seed + 10000 (k N + i))
-    torch_threads: int = 1  # 1 holds up on a shared machine; 2 is faster on an idle one (docs)
+    torch_threads: int = 1  # 1 holds up on a shared machine (docs); the critic's thread uses a second core
     bf16: bool = False  # conv trunks in bfloat16 autocast (faster on CPUs with AMX)
     critic_thread: bool = True  # the critic learns in a second thread beside the actors (same numbers)
     track: bool = False  # if toggled, the run is tracked with wandb (works with WANDB_MODE=offline)
