@@ -49,6 +49,31 @@ def test_hetero_throughput_quick(tmp_path):
     assert "bound" not in out.stdout
 
 
+
+def test_hetero_throughput_runs_each_row_with_its_own_flags(monkeypatch, capsys):
+    # each row measures what its name says: the flags reach the training run, the busy rows run
+    # beside the spinning process, the update rows time the critic with or without its thread
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import throughput_hetero as th
+    calls = []
+    fake_sps = {(): 300.0, ("--no-critic-thread",): 200.0, ("--bf16",): 400.0}
+    monkeypatch.setattr(th, "raw_sps", lambda steps, map_dir: 3000.0)
+    monkeypatch.setattr(th, "update_sps", lambda bf16, repeats, critic_thread=True:
+                        calls.append(("update", bf16, critic_thread)) or 100.0 * (1 + bf16 + critic_thread))
+    monkeypatch.setattr(th, "train", lambda steps, map_dir, extra=(), busy=False:
+                        calls.append(("train", tuple(extra), busy)) or (fake_sps[tuple(extra)] / (1 + busy), 0.5))
+    monkeypatch.setattr(sys, "argv", ["throughput_hetero.py", "--quick"])
+    medians = th.main()
+    assert sorted(c for c in calls if c[0] == "train") == sorted([
+        ("train", (), False), ("train", ("--no-critic-thread",), False), ("train", ("--bf16",), False),
+        ("train", (), True), ("train", ("--no-critic-thread",), True)])
+    assert sorted(c for c in calls if c[0] == "update") == [("update", False, False), ("update", False, True),
+                                                             ("update", True, True)]
+    assert medians["train --no-critic-thread"] == 200
+    assert medians["train --no-critic-thread, one busy process beside it"] == 100
+    assert medians["PPO update alone, --no-critic-thread"] == 100 and medians["PPO update alone"] == 200
+    assert "critic thread / none 1.50" in capsys.readouterr().out
+
 def test_throughput_profile_splits_a_run_into_disjoint_parts(capsys):
     sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
     import throughput

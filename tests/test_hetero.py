@@ -357,17 +357,20 @@ def test_ppo_update_uses_the_advantages_as_they_are_unless_norm_adv(norm_adv):
     assert logs["skilled/policy_loss"] == pytest.approx(expected, abs=1e-5)
 
 
-def test_uvfa_lstm_in_stretches_equals_step_by_step():
+@pytest.mark.parametrize("starts_at, cut", [([(0, 0), (3, 1)], 2), ([(1, 0)], 0)], ids=["t0-t3", "t1"])
+def test_uvfa_lstm_in_stretches_equals_step_by_step(starts_at, cut):
+    # cut: the step after which the first stretch ends (a start at t = 1 cuts after t = 0)
     torch.manual_seed(0)
     critic = ph.Critic("uvfa")
     T, N = 6, 2
     obs = torch.rand(T, N, 4, 42, 42)
     act = torch.randint(0, 5, (T, N))
     starts = torch.zeros(T, N)
-    starts[0, 0] = starts[3, 1] = 1.0
+    for t, n in starts_at:
+        starts[t, n] = 1.0
     states = {}
     e, i, last = critic(obs, act, 1, starts, critic.initial_state(N), states=states)
-    assert sorted(states) == [2, 5]
+    assert sorted(states) == [cut, T - 1]
     # by hand, one step at a time, clearing the state where an episode starts
     state = critic.initial_state(N)
     for t in range(T):
@@ -375,8 +378,8 @@ def test_uvfa_lstm_in_stretches_equals_step_by_step():
         state = (state[0] * keep, state[1] * keep)
         e_t, i_t, state = critic(obs[t:t + 1], act[t:t + 1], 1, torch.zeros(1, N), state)
         assert torch.allclose(e_t[0], e[t], atol=1e-5) and torch.allclose(i_t[0], i[t], atol=1e-5)
-        if t == 2:
-            assert torch.allclose(state[0], states[2][0], atol=1e-6)
+        if t == cut:
+            assert torch.allclose(state[0], states[cut][0], atol=1e-6)
     assert torch.allclose(state[1], last[1], atol=1e-6)
 
 

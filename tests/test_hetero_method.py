@@ -1,8 +1,8 @@
 """ppo_hetero_centralized.py's method, parts that the other hetero tests leave open: the tree
-filter over several episodes, the LSTM's episode cuts, PPO's lower clip bound, RND's fresh
-gradients, Eq. 3.7's statistics (the batch's own frames first, the newest frame in random play),
-beta's switch-off on the advantage, one Adam for one centralized critic, the advantage map's
-weighted A_int and the game success count (the goal only)."""
+filter over several episodes, PPO's lower clip bound, RND's fresh gradients, Eq. 3.7's
+statistics (the batch's own frames first, the newest frame in random play), beta's switch-off on
+the advantage, one Adam for one centralized critic, the advantage map's weighted A_int and the
+game success count (the goal only)."""
 import json
 
 import numpy as np
@@ -31,24 +31,6 @@ def test_tree_filter_flushes_each_skilled_episode_once():
     c.step(0, 1, (9, 9, 0))
     c.step(0, 0, b, done=True)
     assert c.views[1][9, 9, 0] == 0 and c.views[1][b] == 2
-
-
-def test_lstm_clears_its_state_at_a_start_on_the_second_step():
-    torch.manual_seed(0)
-    critic = ph.Critic("uvfa")
-    T_, N_ = 4, 2
-    obs = torch.rand(T_, N_, 4, 42, 42)
-    act = torch.randint(0, 5, (T_, N_))
-    starts = torch.zeros(T_, N_)
-    starts[1, 0] = 1.0  # env 0's new episode begins at t = 1
-    h0 = (torch.rand(1, N_, 128), torch.rand(1, N_, 128))
-    e, i, _ = critic(obs, act, 0, starts, h0)
-    # env 0 from t = 1 on: a fresh episode from a blank state, whatever came before
-    e1, i1, _ = critic(obs[1:, :1], act[1:, :1], 0, torch.zeros(T_ - 1, 1), critic.initial_state(1))
-    assert torch.allclose(e[1:, 0], e1[:, 0], atol=1e-5) and torch.allclose(i[1:, 0], i1[:, 0], atol=1e-5)
-    # env 1 has no start: it goes on from h0 throughout
-    e2, _, _ = critic(obs[:, 1:], act[:, 1:], 0, torch.zeros(T_, 1), (h0[0][:, 1:], h0[1][:, 1:]))
-    assert torch.allclose(e[:, 1], e2[:, 0], atol=1e-5)
 
 
 def test_ppo_clips_a_ratio_below_one_minus_clip_coef():
