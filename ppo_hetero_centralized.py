@@ -25,8 +25,7 @@ CC_CC_sh_action_filter (default); a centralized critic is uvfa in Setup 3, centr
 reward 1 at the goal; the episode cap is a truncation (bootstrapped), the goal a terminal.
 
 Usage:  python ppo_hetero_centralized.py   (Setup 3, the thesis's extended map, far fixed start)
-Docs:   docs/hetero_centralized.md. Running statistics, the game and its maps (built from the stock
-WAD on first use), checks, metrics, logging and checkpoints are in the appendix ("# =====").
+Docs:   docs/hetero_centralized.md. The appendix ("# ====="): the game, its maps, the run management.
 """
 
 import json
@@ -108,6 +107,7 @@ class Args:
     torch_threads: int = 1  # 1 holds up on a shared machine (docs); the critic's thread uses a second core
     bf16: bool = False  # conv trunks in bfloat16 autocast (faster on CPUs with AMX)
     critic_thread: bool = True  # the critic learns in a second thread beside the actors (same numbers)
+    pin_rollout: bool = True  # the rollout and its games on one CPU, the critic's thread on the rest (speed)
     track: bool = False  # if toggled, the run is tracked with wandb (works with WANDB_MODE=offline)
     wandb_project_name: str = "im-sample-efficiency"  # the wandb project name
     wandb_entity: Optional[str] = None  # the entity (team) of the wandb project
@@ -506,6 +506,7 @@ def critic_update(critic, critic_opt, b, args, agent_id):
 def train(args):  # args arrive resolved (resolve_args): the preset and the setup fill the None fields
     run_dir = open_run(args)  # seeds python, numpy and torch, sets the threads; runs/{run_name}
     wad = map_path(args)  # the setup's map, built once from the stock my_way_home.wad, then cached
+    cpus = RolloutCPU(args)  # speed only: the rollout on one CPU with the games it steps (appendix)
     N, T = args.num_envs_per_agent, args.num_steps
     envs = [make_agent_envs(args, wad, skilled=(k == 0), run_dir=run_dir) for k in range(2)]
     n_actions = [N_UNION, N_UNION - 1]
@@ -568,9 +569,8 @@ def train(args):  # args arrive resolved (resolve_args): the preset and the setu
     critic_thread = ThreadPoolExecutor(1) if args.critic_thread else None
 
     def done_training():
-        eps = min(t.episodes for t in trackers)
         steps_done = args.total_timesteps is not None and global_step >= args.total_timesteps
-        return eps >= args.total_episodes or steps_done
+        return min(t.episodes for t in trackers) >= args.total_episodes or steps_done
 
     while not done_training() and not stop_flag.stop:
         update += 1
@@ -578,24 +578,23 @@ def train(args):  # args arrive resolved (resolve_args): the preset and the setu
         for k in range(2):
             buf.append({
                 "obs": np.zeros((T, N, 4, 42, 42), np.float32), "act": np.zeros((T, N), np.int64),
-                "start": np.zeros((T, N), np.float32),
                 "logp": np.zeros((T, N), np.float32), "probs": np.zeros((T, N, n_actions[k]), np.float32),
                 "r_ext": np.zeros((T, N), np.float32), "r_int": np.zeros((T, N), np.float32),
                 "term": np.zeros((T, N), np.float32), "end": np.zeros((T, N), np.float32),
                 "final_obs": {}, "cells": np.zeros((T, N, 2), np.int64),
-                "frames": np.zeros((T, N, 1, 42, 42), np.float32),
+                "frames": np.zeros((T, N, 1, 42, 42), np.float32), "start": np.zeros((T, N), np.float32),
             })
             buf[k]["lstm0"] = lstm_state[k]
 
         # Rollout: both agents step their own games -------------------------------------------
+        cpus.pin()
         tick = time.perf_counter()
         for t in range(T):
             for k in range(2):
                 b = buf[k]
                 b["obs"][t], b["start"][t] = obs[k], starts[k]
                 with torch.no_grad():
-                    logits = actors[k](torch.as_tensor(obs[k]))
-                    dist = torch.distributions.Categorical(logits=logits)
+                    dist = torch.distributions.Categorical(logits=actors[k](torch.as_tensor(obs[k])))
                     action = dist.sample()
                 b["act"][t], b["logp"][t] = action.numpy(), dist.log_prob(action).numpy()
                 b["probs"][t] = dist.probs.numpy()
@@ -632,6 +631,7 @@ def train(args):  # args arrive resolved (resolve_args): the preset and the setu
 
         # Intrinsic rewards (Eq. 3.6), values (Eq. 3.3) and advantages (Eq. 3.2) ----------------
         clock["rollout"] += time.perf_counter() - tick
+        cpus.free()
         tick = time.perf_counter()
         logs = {}
         for k in range(2):
@@ -686,15 +686,15 @@ def train(args):  # args arrive resolved (resolve_args): the preset and the setu
             save_checkpoint(run_dir, checkpoint_state(args, update, global_step, saved))
 
     stopped = stop_flag.stop and not done_training()  # a stop in the last update stops nothing
-    # the handlers stay until the summary is out: a late SIGTERM must not kill it
     for e in envs:
         e.close()
+    cpus.close()
     if args.save_model or stopped:
         save_checkpoint(run_dir, checkpoint_state(args, update, global_step, saved))
     save_maps(run_dir, maps.arrays(), args.save_images)
     summary = write_summary(args, run_dir, global_step, update, stopped, clock, trackers)
     run_logger.close(summary)
-    stop_flag.restore()
+    stop_flag.restore()  # only now: a late SIGTERM must not kill the summary
     return summary
 
 
@@ -870,6 +870,7 @@ def env_info(infos, key, i):
 
 # Maps ----------------------------------------------------------------------------------------
 STOCK_WAD = os.path.join(os.path.dirname(vizdoom.__file__), "scenarios", "my_way_home.wad")
+CACHE_DIR = os.path.join(os.path.expanduser("~"), ".cache", "ppo_hetero_centralized")  # maps, CPU locks
 MAP_VERSION = 3  # in the cached maps' names: a change to the maps must not reuse old files
 STAND_CEILING, LOW_CEILING = 128, 40  # standing needs >= 56 units of headroom, crouched >= 28
 # spawn: (first map spot tid, number of spots) the map's ENTER script draws the start from
@@ -1104,7 +1105,7 @@ def build_map(path, setup, spawn, extra_spot=None):
 
 
 def map_path(args):
-    folder = args.map_dir or os.path.join(os.path.expanduser("~"), ".cache", "ppo_hetero_centralized")
+    folder = args.map_dir or CACHE_DIR
     os.makedirs(folder, exist_ok=True)
     path = os.path.join(folder, f"my_way_home_v{MAP_VERSION}_setup{args.setup}_{args.spawn}.wad")
     if not os.path.exists(path):
@@ -1120,7 +1121,7 @@ class ConfigError(Exception):
 RUN_OPTIONS = (  # what a --resume may change
     "total_episodes", "total_timesteps", "resume", "run_name", "exp_name", "save_model",
     "checkpoint_interval", "progress_interval", "map_interval", "capture_video", "save_images", "track",
-    "wandb_project_name", "wandb_entity", "torch_threads", "map_dir", "critic_thread",
+    "wandb_project_name", "wandb_entity", "torch_threads", "map_dir", "critic_thread", "pin_rollout",
     "bf16")  # bf16: AMX or not
 
 
@@ -1434,6 +1435,68 @@ class RunLogger:
                 if isinstance(v, (int, float)) or v is None:
                     self.wandb.summary[k] = v
             self.wandb.finish()
+
+
+class RolloutCPU:
+    """--pin-rollout (speed only; the numbers are the same): the rollout on one CPU with the games it
+    steps. A game step is two handoffs between this process and the game's; between two CPUs each
+    may wait for an idle virtual CPU to wake, which cost more than the step (docs/hetero_centralized.md).
+    The games' processes inherit the CPU from this thread, pinned when they start; then the thread is
+    pinned for each rollout (pin) and free while it learns (free), as the critic's thread always is.
+    The CPU: the least busy one that no other run of this script holds (a file lock, gone with its
+    process). Not with one CPU, nor with --torch-threads other than 1 (their OpenMP team would share it)."""
+
+    def __init__(self, args, lock_dir=CACHE_DIR):
+        self.all = os.sched_getaffinity(0) if hasattr(os, "sched_setaffinity") else None
+        self.cpu = self.lock = None
+        if self.all is None or len(self.all) < 2 or not args.pin_rollout or args.torch_threads != 1:
+            return
+        idle0 = self.idle_ticks()
+        time.sleep(0.1)  # 10 ticks of /proc/stat: enough to tell a busy CPU from an idle one
+        idle1 = self.idle_ticks()
+        by_idle = sorted(sorted(self.all), key=lambda c: idle0.get(c, 0) - idle1.get(c, 0))
+        self.cpu = next((c for c in by_idle if self.claim(c, lock_dir)), by_idle[0])
+        self.pin()
+
+    @staticmethod
+    def idle_ticks():
+        """Each CPU's idle time so far (/proc/stat, in ticks); none where it cannot be read."""
+        try:
+            with open("/proc/stat") as f:
+                rows = [line.split() for line in f if line[:3] == "cpu" and line[3].isdigit()]
+            return {int(r[0][3:]): int(r[4]) for r in rows}
+        except (OSError, ValueError, IndexError):
+            return {}
+
+    def claim(self, cpu, lock_dir):
+        """Takes cpu's lock unless another run holds it (then, or where no lock can be made: False)."""
+        import fcntl  # here: only Linux pins (os.sched_setaffinity), and Windows has no fcntl
+
+        try:
+            os.makedirs(lock_dir, exist_ok=True)
+            lock = open(os.path.join(lock_dir, f"rollout_cpu{cpu}.lock"), "w")
+        except OSError:
+            return False
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            lock.close()
+            return False
+        self.lock = lock
+        return True
+
+    def pin(self):
+        if self.cpu is not None:
+            os.sched_setaffinity(0, {self.cpu})
+
+    def free(self):
+        if self.cpu is not None:
+            os.sched_setaffinity(0, self.all)
+
+    def close(self):  # train() may run in a longer process (a test, a notebook)
+        self.free()
+        if self.lock is not None:
+            self.lock.close()
 
 
 def open_run(args):

@@ -7,6 +7,7 @@ import signal
 import sys
 import time
 import types
+import warnings
 
 import numpy as np
 import pytest
@@ -266,3 +267,106 @@ def test_a_second_signal_interrupts_at_once():
     finally:
         flag.restore()
     assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
+
+
+def _children():
+    """This process's child processes (the games' vizdoom processes)."""
+    pids = []
+    for task in os.listdir("/proc/self/task"):
+        with open(f"/proc/self/task/{task}/children") as f:
+            pids += [int(p) for p in f.read().split()]
+    return pids
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2,
+                    reason="pinning needs at least 2 CPUs to choose from")
+def test_the_rollout_and_its_games_share_one_cpu_and_the_learning_is_free(tmp_path, monkeypatch):
+    """--pin-rollout (the default): every game process and the training thread while it steps them
+    are on one CPU; the actors' and the critic's updates on all; train() ends with this thread's CPUs
+    as they were. Off: nothing moves."""
+    from conftest import run_main
+    from test_hetero import TINY
+    monkeypatch.chdir(tmp_path)
+    before = os.sched_getaffinity(0)
+    seen = {}
+    real_envs, real_actor_update, real_critic_update = ph.make_agent_envs, ph.actor_update, ph.critic_update
+
+    def make_agent_envs(*a, **k):
+        older = set(_children())  # other tests' games may still run
+        envs = real_envs(*a, **k)
+        real_step = envs.step
+
+        def step(actions):
+            seen.setdefault("rollout", set()).add(frozenset(os.sched_getaffinity(0)))
+            return real_step(actions)
+
+        envs.step = step
+        seen.setdefault("games", []).extend(os.sched_getaffinity(p) for p in set(_children()) - older)
+        return envs
+
+    def actor_update(*a, **k):
+        seen.setdefault("learn", set()).add(frozenset(os.sched_getaffinity(0)))
+        return real_actor_update(*a, **k)
+
+    def critic_update(*a, **k):
+        seen.setdefault("learn", set()).add(frozenset(os.sched_getaffinity(0)))
+        return real_critic_update(*a, **k)
+
+    monkeypatch.setattr(ph, "make_agent_envs", make_agent_envs)
+    monkeypatch.setattr(ph, "actor_update", actor_update)
+    monkeypatch.setattr(ph, "critic_update", critic_update)
+    for name, flags in (("pinned", []), ("off", ["--no-pin-rollout"])):
+        seen.clear()
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", ResourceWarning)
+            run_main(ph, TINY + ["--map-dir", str(tmp_path / "maps"), "--run-name", name] + flags)
+        assert os.sched_getaffinity(0) == before
+        assert not [w for w in caught if "rollout_cpu" in str(w.message)]  # train() closed its lock
+        assert seen["learn"] == {frozenset(before)}  # the actors' and the critic's thread, every update
+        assert len(seen["games"]) >= 4  # 2 per agent
+        if name == "pinned":
+            (cpu,) = seen["rollout"]  # one set, every step of every rollout
+            assert len(cpu) == 1 and cpu < before and all(g == cpu for g in seen["games"])
+        else:
+            assert seen["rollout"] == {frozenset(before)} and all(g == before for g in seen["games"])
+
+
+@pytest.mark.parametrize("cpus, flags, held, pinned", [
+    ({0, 1}, {}, [], {1}), ({2, 5, 7}, {}, [], {5}), ({2, 5, 7}, {}, [5], {7}), ({0, 1}, {}, [0, 1], {1}),
+    ({3}, {}, [], None), ({0, 1}, {"pin_rollout": False}, [], None), ({0, 1}, {"torch_threads": 2}, [], None),
+    ({0, 1}, {"torch_threads": 0}, [], None),
+], ids=["two CPUs", "a task's three", "the idlest one held", "all held", "one CPU", "off", "two torch threads",
+        "torch's own threads"])
+def test_pin_rollout_takes_the_least_busy_free_cpu_and_only_where_it_can(cpus, flags, held, pinned, tmp_path,
+                                                                        monkeypatch):
+    """The CPU whose idle time grew most over the sample (a busy process beside the run is on the
+    other) of those no other run holds (two runs started together take two CPUs), the least busy if
+    all are held; not with one CPU, nor with an OpenMP team (--torch-threads other than 1) that would
+    share it. The lock goes with the run."""
+    import fcntl
+    ticks = iter([{0: 100, 1: 100, 2: 50, 5: 50, 7: 50}, {0: 104, 1: 110, 2: 51, 5: 60, 7: 58}])
+    calls = []
+    monkeypatch.setattr(ph.RolloutCPU, "idle_ticks", staticmethod(lambda: next(ticks)))
+    monkeypatch.setattr(ph.time, "sleep", lambda s: None)
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(cpus))
+    monkeypatch.setattr(os, "sched_setaffinity", lambda pid, c: calls.append(set(c)))
+    others = [open(tmp_path / f"rollout_cpu{c}.lock", "w") for c in held]  # other runs' locks
+    for f in others:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    cpu = ph.RolloutCPU(ph.Args(**flags), lock_dir=str(tmp_path))
+    cpu.free()
+    cpu.pin()
+    if pinned is None:
+        assert calls == [] and cpu.lock is None
+    else:
+        assert calls == [pinned, cpus, pinned]  # at the start (the games inherit it), then per rollout
+        if min(pinned) not in held:  # held by this run until close()
+            with open(tmp_path / f"rollout_cpu{min(pinned)}.lock", "w") as f, pytest.raises(OSError):
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    cpu.close()
+    assert calls[-1:] == ([] if pinned is None else [cpus])
+    for c in set(cpus) - set(held):  # every lock is free again
+        with open(tmp_path / f"rollout_cpu{c}.lock", "w") as f:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    for f in others:
+        f.close()
