@@ -107,7 +107,7 @@ class Args:
     torch_threads: int = 1  # 1 holds up on a shared machine (docs); the critic's thread uses a second core
     bf16: bool = False  # conv trunks in bfloat16 autocast (faster on CPUs with AMX)
     critic_thread: bool = True  # the critic learns in a second thread beside the actors (same numbers)
-    pin_rollout: bool = True  # the rollout and its games on one CPU, the critic's thread on the rest (speed)
+    pin_rollout: bool = True  # the rollout and its games on one CPU; the updates on all (speed, same numbers)
     track: bool = False  # if toggled, the run is tracked with wandb (works with WANDB_MODE=offline)
     wandb_project_name: str = "im-sample-efficiency"  # the wandb project name
     wandb_entity: Optional[str] = None  # the entity (team) of the wandb project
