@@ -506,9 +506,7 @@ def critic_update(critic, critic_opt, b, args, agent_id):
 def train(args):  # args arrive resolved (resolve_args): the preset and the setup fill the None fields
     run_dir = open_run(args)  # seeds python, numpy and torch, sets the threads; runs/{run_name}
     wad = map_path(args)  # the setup's map, built once from the stock my_way_home.wad, then cached
-    cpus = RolloutCPU(args)  # speed only: the rollout on one CPU with the games it steps (appendix)
     N, T = args.num_envs_per_agent, args.num_steps
-    envs = [make_agent_envs(args, wad, skilled=(k == 0), run_dir=run_dir) for k in range(2)]
     n_actions = [N_UNION, N_UNION - 1]
 
     actors = [Actor(n, args.bf16) for n in n_actions]
@@ -543,6 +541,8 @@ def train(args):  # args arrive resolved (resolve_args): the preset and the setu
             tracker.hold_until = global_step + N * args.max_episode_steps
     run_logger = RunLogger(args, run_dir, update if args.resume else None)
     stop_flag = StopFlag()
+    rollout_cpu = RolloutCPU(args)  # speed only: pins this thread now, so that the games started next
+    envs = [make_agent_envs(args, wad, skilled=(k == 0), run_dir=run_dir) for k in range(2)]  # share its CPU
 
     obs, pos, starts = [], [], []
     for k in range(2):
@@ -587,7 +587,7 @@ def train(args):  # args arrive resolved (resolve_args): the preset and the setu
             buf[k]["lstm0"] = lstm_state[k]
 
         # Rollout: both agents step their own games -------------------------------------------
-        cpus.pin()
+        rollout_cpu.pin()  # this thread joins its games' CPU while it steps them (appendix)
         tick = time.perf_counter()
         for t in range(T):
             for k in range(2):
@@ -631,7 +631,7 @@ def train(args):  # args arrive resolved (resolve_args): the preset and the setu
 
         # Intrinsic rewards (Eq. 3.6), values (Eq. 3.3) and advantages (Eq. 3.2) ----------------
         clock["rollout"] += time.perf_counter() - tick
-        cpus.free()
+        rollout_cpu.free()
         tick = time.perf_counter()
         logs = {}
         for k in range(2):
@@ -688,7 +688,7 @@ def train(args):  # args arrive resolved (resolve_args): the preset and the setu
     stopped = stop_flag.stop and not done_training()  # a stop in the last update stops nothing
     for e in envs:
         e.close()
-    cpus.close()
+    rollout_cpu.close()
     if args.save_model or stopped:
         save_checkpoint(run_dir, checkpoint_state(args, update, global_step, saved))
     save_maps(run_dir, maps.arrays(), args.save_images)
@@ -1440,13 +1440,15 @@ class RunLogger:
 class RolloutCPU:
     """--pin-rollout (speed only; the numbers are the same): the rollout on one CPU with the games it
     steps. A game step is two handoffs between this process and the game's; between two CPUs each
-    may wait for an idle virtual CPU to wake, which cost more than the step (docs/hetero_centralized.md).
-    The games' processes inherit the CPU from this thread, pinned when they start; then the thread is
-    pinned for each rollout (pin) and free while it learns (free), as the critic's thread always is.
-    The CPU: the least busy one that no other run of this script holds (a file lock, gone with its
-    process). Not with one CPU, nor with --torch-threads other than 1 (their OpenMP team would share it)."""
+    may wait for an idle virtual CPU to wake, which can cost more than the step (docs/hetero_centralized.md).
+    The constructor pins this thread, so that the games' processes started next keep its CPU; then
+    the thread is pinned for each rollout (pin) and free while it learns (free). The critic's thread
+    is never pinned: it starts at the executor's first submit, after a free(). The CPU: the least
+    busy one that no other run of this script holds (a file lock, gone with its process); if every
+    CPU is held, or no lock can be made, the least busy one. Not with one CPU, nor with
+    --torch-threads other than 1 (their OpenMP team would share the CPU)."""
 
-    def __init__(self, args, lock_dir=CACHE_DIR):
+    def __init__(self, args, lock_dir=None):
         self.all = os.sched_getaffinity(0) if hasattr(os, "sched_setaffinity") else None
         self.cpu = self.lock = None
         if self.all is None or len(self.all) < 2 or not args.pin_rollout or args.torch_threads != 1:
@@ -1455,7 +1457,7 @@ class RolloutCPU:
         time.sleep(0.1)  # 10 ticks of /proc/stat: enough to tell a busy CPU from an idle one
         idle1 = self.idle_ticks()
         by_idle = sorted(sorted(self.all), key=lambda c: idle0.get(c, 0) - idle1.get(c, 0))
-        self.cpu = next((c for c in by_idle if self.claim(c, lock_dir)), by_idle[0])
+        self.cpu = next((c for c in by_idle if self.claim(c, lock_dir or CACHE_DIR)), by_idle[0])
         self.pin()
 
     @staticmethod
@@ -1493,7 +1495,7 @@ class RolloutCPU:
         if self.cpu is not None:
             os.sched_setaffinity(0, self.all)
 
-    def close(self):  # train() may run in a longer process (a test, a notebook)
+    def close(self):  # train() may run in a longer process (a test; an exception out of train skips it)
         self.free()
         if self.lock is not None:
             self.lock.close()

@@ -287,6 +287,7 @@ def test_the_rollout_and_its_games_share_one_cpu_and_the_learning_is_free(tmp_pa
     from conftest import run_main
     from test_hetero import TINY
     monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(ph, "CACHE_DIR", str(tmp_path / "locks"))  # not a real run's locks
     before = os.sched_getaffinity(0)
     seen = {}
     real_envs, real_actor_update, real_critic_update = ph.make_agent_envs, ph.actor_update, ph.critic_update
@@ -322,6 +323,8 @@ def test_the_rollout_and_its_games_share_one_cpu_and_the_learning_is_free(tmp_pa
             run_main(ph, TINY + ["--map-dir", str(tmp_path / "maps"), "--run-name", name] + flags)
         assert os.sched_getaffinity(0) == before
         assert not [w for w in caught if "rollout_cpu" in str(w.message)]  # train() closed its lock
+        if name == "pinned":
+            assert len(list((tmp_path / "locks").glob("rollout_cpu*.lock"))) == 1  # it took one lock
         assert seen["learn"] == {frozenset(before)}  # the actors' and the critic's thread, every update
         assert len(seen["games"]) >= 4  # 2 per agent
         if name == "pinned":
@@ -333,18 +336,22 @@ def test_the_rollout_and_its_games_share_one_cpu_and_the_learning_is_free(tmp_pa
 
 @pytest.mark.parametrize("cpus, flags, held, pinned", [
     ({0, 1}, {}, [], {1}), ({2, 5, 7}, {}, [], {5}), ({2, 5, 7}, {}, [5], {7}), ({0, 1}, {}, [0, 1], {1}),
+    ({2, 5, 7}, {"stat": False}, [2], {5}), ({0, 1}, {"lock_dir": False}, [], {1}),
     ({3}, {}, [], None), ({0, 1}, {"pin_rollout": False}, [], None), ({0, 1}, {"torch_threads": 2}, [], None),
     ({0, 1}, {"torch_threads": 0}, [], None),
-], ids=["two CPUs", "a task's three", "the idlest one held", "all held", "one CPU", "off", "two torch threads",
-        "torch's own threads"])
+], ids=["two CPUs", "a task's three", "the idlest one held", "all held", "no /proc/stat", "no lock possible",
+        "one CPU", "off", "two torch threads", "torch's own threads"])
 def test_pin_rollout_takes_the_least_busy_free_cpu_and_only_where_it_can(cpus, flags, held, pinned, tmp_path,
                                                                         monkeypatch):
     """The CPU whose idle time grew most over the sample (a busy process beside the run is on the
     other) of those no other run holds (two runs started together take two CPUs), the least busy if
-    all are held; not with one CPU, nor with an OpenMP team (--torch-threads other than 1) that would
-    share it. The lock goes with the run."""
+    all are held or no lock can be made (in CPU order where /proc/stat cannot be read); not with one
+    CPU, nor with an OpenMP team (--torch-threads other than 1) that would share it. The lock goes
+    with the run."""
+    flags = dict(flags)
+    stat, lock_ok = flags.pop("stat", True), flags.pop("lock_dir", True)
     import fcntl
-    ticks = iter([{0: 100, 1: 100, 2: 50, 5: 50, 7: 50}, {0: 104, 1: 110, 2: 51, 5: 60, 7: 58}])
+    ticks = iter([{0: 100, 1: 100, 2: 50, 5: 50, 7: 50}, {0: 104, 1: 110, 2: 51, 5: 60, 7: 58}] if stat else [{}, {}])
     calls = []
     monkeypatch.setattr(ph.RolloutCPU, "idle_ticks", staticmethod(lambda: next(ticks)))
     monkeypatch.setattr(ph.time, "sleep", lambda s: None)
@@ -353,14 +360,19 @@ def test_pin_rollout_takes_the_least_busy_free_cpu_and_only_where_it_can(cpus, f
     others = [open(tmp_path / f"rollout_cpu{c}.lock", "w") for c in held]  # other runs' locks
     for f in others:
         fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    cpu = ph.RolloutCPU(ph.Args(**flags), lock_dir=str(tmp_path))
+    (tmp_path / "a_file").write_text("")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", ResourceWarning)
+        cpu = ph.RolloutCPU(ph.Args(**flags), lock_dir=str(tmp_path if lock_ok else tmp_path / "a_file" / "locks"))
+    assert not [w for w in caught if "rollout_cpu" in str(w.message)]  # a lock it could not take is closed
     cpu.free()
     cpu.pin()
     if pinned is None:
         assert calls == [] and cpu.lock is None
     else:
         assert calls == [pinned, cpus, pinned]  # at the start (the games inherit it), then per rollout
-        if min(pinned) not in held:  # held by this run until close()
+        assert (cpu.lock is None) == (min(pinned) in held or not lock_ok)
+        if min(pinned) not in held and lock_ok:  # held by this run until close()
             with open(tmp_path / f"rollout_cpu{min(pinned)}.lock", "w") as f, pytest.raises(OSError):
                 fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
     cpu.close()
