@@ -107,7 +107,6 @@ class Args:
     torch_threads: int = 1  # 1 holds up on a shared machine (docs); the critic's thread uses a second core
     bf16: bool = False  # conv trunks in bfloat16 autocast (faster on CPUs with AMX)
     critic_thread: bool = True  # the critic learns in a second thread beside the actors (same numbers)
-    pin_rollout: bool = True  # the rollout and its games on one CPU; the updates on all (speed, same numbers)
     track: bool = False  # if toggled, the run is tracked with wandb (works with WANDB_MODE=offline)
     wandb_project_name: str = "im-sample-efficiency"  # the wandb project name
     wandb_entity: Optional[str] = None  # the entity (team) of the wandb project
@@ -507,6 +506,7 @@ def train(args):  # args arrive resolved (resolve_args): the preset and the setu
     run_dir = open_run(args)  # seeds python, numpy and torch, sets the threads; runs/{run_name}
     wad = map_path(args)  # the setup's map, built once from the stock my_way_home.wad, then cached
     N, T = args.num_envs_per_agent, args.num_steps
+    envs = [make_agent_envs(args, wad, skilled=(k == 0), run_dir=run_dir) for k in range(2)]
     n_actions = [N_UNION, N_UNION - 1]
 
     actors = [Actor(n, args.bf16) for n in n_actions]
@@ -541,8 +541,6 @@ def train(args):  # args arrive resolved (resolve_args): the preset and the setu
             tracker.hold_until = global_step + N * args.max_episode_steps
     run_logger = RunLogger(args, run_dir, update if args.resume else None)
     stop_flag = StopFlag()
-    rollout_cpu = RolloutCPU(args)  # speed only: pins this thread now, so that the games started next
-    envs = [make_agent_envs(args, wad, skilled=(k == 0), run_dir=run_dir) for k in range(2)]  # share its CPU
 
     obs, pos, starts = [], [], []
     for k in range(2):
@@ -587,7 +585,6 @@ def train(args):  # args arrive resolved (resolve_args): the preset and the setu
             buf[k]["lstm0"] = lstm_state[k]
 
         # Rollout: both agents step their own games -------------------------------------------
-        rollout_cpu.pin()  # this thread joins its games' CPU while it steps them (appendix)
         tick = time.perf_counter()
         for t in range(T):
             for k in range(2):
@@ -631,7 +628,6 @@ def train(args):  # args arrive resolved (resolve_args): the preset and the setu
 
         # Intrinsic rewards (Eq. 3.6), values (Eq. 3.3) and advantages (Eq. 3.2) ----------------
         clock["rollout"] += time.perf_counter() - tick
-        rollout_cpu.free()
         tick = time.perf_counter()
         logs = {}
         for k in range(2):
@@ -688,7 +684,6 @@ def train(args):  # args arrive resolved (resolve_args): the preset and the setu
     stopped = stop_flag.stop and not done_training()  # a stop in the last update stops nothing
     for e in envs:
         e.close()
-    rollout_cpu.close()
     if args.save_model or stopped:
         save_checkpoint(run_dir, checkpoint_state(args, update, global_step, saved))
     save_maps(run_dir, maps.arrays(), args.save_images)
@@ -870,7 +865,6 @@ def env_info(infos, key, i):
 
 # Maps ----------------------------------------------------------------------------------------
 STOCK_WAD = os.path.join(os.path.dirname(vizdoom.__file__), "scenarios", "my_way_home.wad")
-CACHE_DIR = os.path.join(os.path.expanduser("~"), ".cache", "ppo_hetero_centralized")  # maps, CPU locks
 MAP_VERSION = 3  # in the cached maps' names: a change to the maps must not reuse old files
 STAND_CEILING, LOW_CEILING = 128, 40  # standing needs >= 56 units of headroom, crouched >= 28
 # spawn: (first map spot tid, number of spots) the map's ENTER script draws the start from
@@ -1105,7 +1099,7 @@ def build_map(path, setup, spawn, extra_spot=None):
 
 
 def map_path(args):
-    folder = args.map_dir or CACHE_DIR
+    folder = args.map_dir or os.path.join(os.path.expanduser("~"), ".cache", "ppo_hetero_centralized")
     os.makedirs(folder, exist_ok=True)
     path = os.path.join(folder, f"my_way_home_v{MAP_VERSION}_setup{args.setup}_{args.spawn}.wad")
     if not os.path.exists(path):
@@ -1121,7 +1115,7 @@ class ConfigError(Exception):
 RUN_OPTIONS = (  # what a --resume may change
     "total_episodes", "total_timesteps", "resume", "run_name", "exp_name", "save_model",
     "checkpoint_interval", "progress_interval", "map_interval", "capture_video", "save_images", "track",
-    "wandb_project_name", "wandb_entity", "torch_threads", "map_dir", "critic_thread", "pin_rollout",
+    "wandb_project_name", "wandb_entity", "torch_threads", "map_dir", "critic_thread",
     "bf16")  # bf16: AMX or not
 
 
@@ -1435,70 +1429,6 @@ class RunLogger:
                 if isinstance(v, (int, float)) or v is None:
                     self.wandb.summary[k] = v
             self.wandb.finish()
-
-
-class RolloutCPU:
-    """--pin-rollout (speed only; the numbers are the same): the rollout on one CPU with the games it
-    steps. A game step is two handoffs between this process and the game's; between two CPUs each
-    may wait for an idle virtual CPU to wake, which can cost more than the step (docs/hetero_centralized.md).
-    The constructor pins this thread, so that the games' processes started next keep its CPU; then
-    the thread is pinned for each rollout (pin) and free while it learns (free). The critic's thread
-    is never pinned: it starts at the executor's first submit, after a free(). The CPU: the least
-    busy one that no other run of this script holds (a file lock, gone with its process); if every
-    CPU is held, or no lock can be made, the least busy one. Not with one CPU, nor with
-    --torch-threads other than 1 (their OpenMP team would share the CPU)."""
-
-    def __init__(self, args, lock_dir=None):
-        self.all = os.sched_getaffinity(0) if hasattr(os, "sched_setaffinity") else None
-        self.cpu = self.lock = None
-        if self.all is None or len(self.all) < 2 or not args.pin_rollout or args.torch_threads != 1:
-            return
-        idle0 = self.idle_ticks()
-        time.sleep(0.1)  # 10 ticks of /proc/stat: enough to tell a busy CPU from an idle one
-        idle1 = self.idle_ticks()
-        by_idle = sorted(sorted(self.all), key=lambda c: idle0.get(c, 0) - idle1.get(c, 0))
-        self.cpu = next((c for c in by_idle if self.claim(c, lock_dir or CACHE_DIR)), by_idle[0])
-        self.pin()
-
-    @staticmethod
-    def idle_ticks():
-        """Each CPU's idle time so far (/proc/stat, in ticks); none where it cannot be read."""
-        try:
-            with open("/proc/stat") as f:
-                rows = [line.split() for line in f if line[:3] == "cpu" and line[3].isdigit()]
-            return {int(r[0][3:]): int(r[4]) for r in rows}
-        except (OSError, ValueError, IndexError):
-            return {}
-
-    def claim(self, cpu, lock_dir):
-        """Takes cpu's lock unless another run holds it (then, or where no lock can be made: False)."""
-        import fcntl  # here: only Linux pins (os.sched_setaffinity), and Windows has no fcntl
-
-        try:
-            os.makedirs(lock_dir, exist_ok=True)
-            lock = open(os.path.join(lock_dir, f"rollout_cpu{cpu}.lock"), "w")
-        except OSError:
-            return False
-        try:
-            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            lock.close()
-            return False
-        self.lock = lock
-        return True
-
-    def pin(self):
-        if self.cpu is not None:
-            os.sched_setaffinity(0, {self.cpu})
-
-    def free(self):
-        if self.cpu is not None:
-            os.sched_setaffinity(0, self.all)
-
-    def close(self):  # train() may run in a longer process (a test; an exception out of train skips it)
-        self.free()
-        if self.lock is not None:
-            self.lock.close()
 
 
 def open_run(args):

@@ -5,20 +5,18 @@
 
 Measures, in total agent steps/s (both agents together):
 - raw: both agents' games as the script builds them (Setup 3 defaults: 3 games each, frame
-  skip 4, 42x42 frames, 4 stacked), random actions, no learning; this thread and the games on one
-  CPU as the script's --pin-rollout does, and not (--no-pin-rollout);
+  skip 4, 42x42 frames, 4 stacked), random actions, no learning;
 - train: the script with its Setup 3 defaults, with --no-critic-thread (the critic learns after
-  the actors, in the training thread), with --no-pin-rollout (the rollout and the games where the
-  scheduler puts them) and with --bf16, as a subprocess (its summary.json: SPS and how the wall
-  time splits between the rollout and the learning);
-- train beside a busy process: the defaults, --no-critic-thread and --no-pin-rollout while one
-  single-threaded Python loop spins on this machine (a shared machine; the issue asks for at least
-  45% of the idle figure);
+  the actors, in the training thread) and with --bf16, as a subprocess (its summary.json: SPS and
+  how the wall time splits between the rollout and the learning);
+- train beside a busy process: the defaults and --no-critic-thread while one single-threaded
+  Python loop spins on this machine (a shared machine; the issue asks for at least 45% of the
+  idle figure);
 - PPO update alone: both agents' actor_update and critic_update on random rollouts, timed: what
   this implementation's update costs per agent step (float32 with and without the critic's
   thread, and --bf16).
-It prints the ratios training / raw stepping, shared / idle, with / without the critic's
-thread and with / without --pin-rollout. (An earlier version printed a "bound" for any implementation from the float32 matmul
+It prints the ratios training / raw stepping, shared / idle and with / without the critic's
+thread. (An earlier version printed a "bound" for any implementation from the float32 matmul
 peak; bf16 on AMX and the games' idle handoffs made it wrong, so it is gone.) Repeats alternate
 between the measurements and medians are printed. The first seconds of a training run (building the maps, starting 6 games) count
 too, as they do for a user. Run it on an idle machine.
@@ -38,14 +36,12 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPT = "ppo_hetero_centralized"
 
 
-def raw_sps(steps, map_dir, pin=True):
-    """Random play in both agents' games: agent steps/s; with pin, this thread and the games on one
-    CPU, as the script's --pin-rollout."""
+def raw_sps(steps, map_dir):
+    """Random play in both agents' games: agent steps/s."""
     sys.path.insert(0, ROOT)
     ph = __import__(SCRIPT)
-    args = ph.resolve_args(ph.Args(map_dir=map_dir, pin_rollout=pin))
+    args = ph.resolve_args(ph.Args(map_dir=map_dir))
     wad = ph.map_path(args)
-    cpus = ph.RolloutCPU(args)
     envs = [ph.make_agent_envs(args, wad, skilled=(k == 0)) for k in range(2)]
     for k, e in enumerate(envs):
         e.reset(seed=[1 + 10000 * (k * e.num_envs + i) for i in range(e.num_envs)])
@@ -58,7 +54,6 @@ def raw_sps(steps, map_dir, pin=True):
     sps = n / (time.perf_counter() - start)
     for e in envs:
         e.close()
-    cpus.close()
     return sps
 
 
@@ -149,18 +144,17 @@ def main():
         a.steps, a.raw_steps, a.repeats = 50, 100, 1  # 50: one rollout, one update
     if a.steps <= 0 or a.raw_steps <= 0 or a.repeats <= 0:
         p.error("--steps, --raw-steps and --repeats must be positive")
-    trains = (("train (defaults)", (), False), ("train --no-critic-thread", ("--no-critic-thread",), False),
-              ("train --no-pin-rollout", ("--no-pin-rollout",), False), ("train --bf16", ("--bf16",), False),
-              ("train (defaults), one busy process beside it", (), True),
-              ("train --no-critic-thread, one busy process beside it", ("--no-critic-thread",), True),
-              ("train --no-pin-rollout, one busy process beside it", ("--no-pin-rollout",), True))
-    rows = {"raw (random actions)": [], "raw, --no-pin-rollout": [], **{name: [] for name, _, _ in trains},
+    rows = {"raw (random actions)": [], "train (defaults)": [], "train --no-critic-thread": [], "train --bf16": [],
+            "train (defaults), one busy process beside it": [],
+            "train --no-critic-thread, one busy process beside it": [],
             "PPO update alone": [], "PPO update alone, --no-critic-thread": [], "PPO update alone, --bf16": []}
     learn_frac = {name: [] for name in rows if name.startswith("train")}
+    trains = (("train (defaults)", (), False), ("train --no-critic-thread", ("--no-critic-thread",), False),
+              ("train --bf16", ("--bf16",), False), ("train (defaults), one busy process beside it", (), True),
+              ("train --no-critic-thread, one busy process beside it", ("--no-critic-thread",), True))
     with tempfile.TemporaryDirectory() as map_dir:
         for _ in range(a.repeats):
             rows["raw (random actions)"].append(raw_sps(a.raw_steps, map_dir))
-            rows["raw, --no-pin-rollout"].append(raw_sps(a.raw_steps, map_dir, pin=False))
             rows["PPO update alone"].append(update_sps(False, 1 if a.quick else 5))
             rows["PPO update alone, --no-critic-thread"].append(update_sps(False, 1 if a.quick else 5, False))
             rows["PPO update alone, --bf16"].append(update_sps(True, 1 if a.quick else 5))
@@ -177,8 +171,7 @@ def main():
         print(f"| {name} | {m:,.0f} | {frac} |")
     ratios = {"train / raw": medians["train (defaults)"] / medians["raw (random actions)"],
               "shared / idle": medians["train (defaults), one busy process beside it"] / medians["train (defaults)"],
-              "critic thread / none": medians["train (defaults)"] / medians["train --no-critic-thread"],
-              "pinned / not": medians["train (defaults)"] / medians["train --no-pin-rollout"]}
+              "critic thread / none": medians["train (defaults)"] / medians["train --no-critic-thread"]}
     print("ratios: " + ", ".join(f"{k} {v:.2f}" for k, v in ratios.items()))
     if a.json:
         with open(a.json, "w") as f:

@@ -30,10 +30,8 @@ def test_hetero_throughput_quick(tmp_path):
                           "--json", str(tmp_path / "t.json")], cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr
     assert f"{os.cpu_count()} cores" in out.stdout
-    for name in ["raw (random actions)", "raw, --no-pin-rollout", "train (defaults)", "train --no-critic-thread",
-                 "train --no-pin-rollout", "train --bf16", "train (defaults), one busy process beside it",
-                 "train --no-critic-thread, one busy process beside it",
-                 "train --no-pin-rollout, one busy process beside it",
+    for name in ["raw (random actions)", "train (defaults)", "train --no-critic-thread", "train --bf16",
+                 "train (defaults), one busy process beside it", "train --no-critic-thread, one busy process beside it",
                  "PPO update alone", "PPO update alone, --no-critic-thread", "PPO update alone, --bf16"]:
         m = re.search(re.escape(f"| {name} | ") + r"([\d,]+) \|", out.stdout)
         assert m and float(m.group(1).replace(",", "")) > 0, out.stdout
@@ -46,9 +44,8 @@ def test_hetero_throughput_quick(tmp_path):
         m["train (defaults), one busy process beside it"] / m["train (defaults)"])
     assert saved["ratios"]["critic thread / none"] == pytest.approx(
         m["train (defaults)"] / m["train --no-critic-thread"])
-    assert saved["ratios"]["pinned / not"] == pytest.approx(m["train (defaults)"] / m["train --no-pin-rollout"])
-    assert re.search(r"ratios: train / raw [\d.]+, shared / idle [\d.]+, critic thread / none [\d.]+, "
-                     r"pinned / not [\d.]+", out.stdout), out.stdout
+    assert re.search(r"ratios: train / raw [\d.]+, shared / idle [\d.]+, critic thread / none [\d.]+",
+                     out.stdout), out.stdout
     assert "bound" not in out.stdout
 
 
@@ -59,8 +56,8 @@ def test_hetero_throughput_runs_each_row_with_its_own_flags(monkeypatch, capsys)
     sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
     import throughput_hetero as th
     calls = []
-    fake_sps = {(): 300.0, ("--no-critic-thread",): 200.0, ("--bf16",): 400.0, ("--no-pin-rollout",): 250.0}
-    monkeypatch.setattr(th, "raw_sps", lambda steps, map_dir, pin=True: 3000.0 if pin else 1000.0)
+    fake_sps = {(): 300.0, ("--no-critic-thread",): 200.0, ("--bf16",): 400.0}
+    monkeypatch.setattr(th, "raw_sps", lambda steps, map_dir: 3000.0)
     monkeypatch.setattr(th, "update_sps", lambda bf16, repeats, critic_thread=True:
                         calls.append(("update", bf16, critic_thread)) or 100.0 * (1 + bf16 + critic_thread))
     monkeypatch.setattr(th, "train", lambda steps, map_dir, extra=(), busy=False:
@@ -69,17 +66,13 @@ def test_hetero_throughput_runs_each_row_with_its_own_flags(monkeypatch, capsys)
     medians = th.main()
     assert sorted(c for c in calls if c[0] == "train") == sorted([
         ("train", (), False), ("train", ("--no-critic-thread",), False), ("train", ("--bf16",), False),
-        ("train", (), True), ("train", ("--no-critic-thread",), True),
-        ("train", ("--no-pin-rollout",), False), ("train", ("--no-pin-rollout",), True)])
+        ("train", (), True), ("train", ("--no-critic-thread",), True)])
     assert sorted(c for c in calls if c[0] == "update") == [("update", False, False), ("update", False, True),
                                                              ("update", True, True)]
     assert medians["train --no-critic-thread"] == 200
     assert medians["train --no-critic-thread, one busy process beside it"] == 100
     assert medians["PPO update alone, --no-critic-thread"] == 100 and medians["PPO update alone"] == 200
-    assert medians["raw (random actions)"] == 3000 and medians["raw, --no-pin-rollout"] == 1000
-    assert medians["train --no-pin-rollout, one busy process beside it"] == 125
-    out = capsys.readouterr().out
-    assert "critic thread / none 1.50" in out and "pinned / not 1.20" in out
+    assert "critic thread / none 1.50" in capsys.readouterr().out
 
 def test_throughput_profile_splits_a_run_into_disjoint_parts(capsys):
     sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
