@@ -43,6 +43,10 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Literal, Optional
 
+# before numpy loads: one BLAS thread for the frame resize, which runs beside the training thread
+# (GameThread); a second one spins on the core the games need (docs/results.md)
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import gymnasium as gym
 import numpy as np
 import torch
@@ -107,6 +111,7 @@ class Args:
     torch_threads: int = 1  # 1 holds up on a shared machine (docs); the critic's thread uses a second core
     bf16: bool = False  # conv trunks in bfloat16 autocast (faster on CPUs with AMX)
     critic_thread: bool = True  # the critic learns in a second thread beside the actors (same numbers)
+    game_thread: bool = True  # an agent's games step in a thread while the other agent acts (same numbers)
     track: bool = False  # if toggled, the run is tracked with wandb (works with WANDB_MODE=offline)
     wandb_project_name: str = "im-sample-efficiency"  # the wandb project name
     wandb_entity: Optional[str] = None  # the entity (team) of the wandb project
@@ -318,18 +323,6 @@ class RNDCuriosity:
     def observe(self, agent, frames):
         self.norms[self.index(agent)].update(frames)
 
-    def state_dict(self):
-        return {"models": [m.state_dict() for m in self.models],
-                "optimizers": [o.state_dict() for o in self.optimizers],
-                "norms": [n.state_dict() for n in self.norms]}
-
-    def load_state_dict(self, state):
-        for m, o, n, ms, os_, ns in zip(self.models, self.optimizers, self.norms,
-                                        state["models"], state["optimizers"], state["norms"]):
-            m.load_state_dict(ms)
-            o.load_state_dict(os_)
-            n.load_state_dict(ns)
-
     def bonus(self, agent, frames):
         with torch.no_grad():
             return self.models[self.index(agent)](self._input(agent, frames)).numpy()
@@ -367,13 +360,6 @@ class IntrinsicReturnNorm:
             G[t] = self.G
         self.rms.update(G.reshape(-1))
         return r_int / np.sqrt(self.rms.var + 1e-8)
-
-    def state_dict(self):
-        return {"G": self.G, "rms": self.rms.state_dict()}
-
-    def load_state_dict(self, state):
-        self.G = state["G"]
-        self.rms.load_state_dict(state["rms"])
 
 
 # PPO -------------------------------------------------------------------------------------------
@@ -565,10 +551,43 @@ def train(args):  # args arrive resolved (resolve_args): the preset and the setu
     ep_shortcut = [np.zeros(N, bool) for _ in AGENTS]
     clock = {"start_step": global_step, "start": time.time(), "rollout": 0.0, "learn": 0.0}
     critic_thread = ThreadPoolExecutor(1) if args.critic_thread else None
+    games = GameThread(args.game_thread)
 
     def done_training():
         steps_done = args.total_timesteps is not None and global_step >= args.total_timesteps
         return min(t.episodes for t in trackers) >= args.total_episodes or steps_done
+
+    def record(t, k, action, stepping):  # agent k's step t: its rewards, counts and episode ends
+        b = buf[k]
+        next_obs, reward, term, trunc, infos = stepping()
+        done = term | trunc
+        for i in range(N):  # env_info: this step's info (final_info where the game ended)
+            x, y = float(env_info(infos, "x", i)), float(env_info(infos, "y", i))
+            irreproducible = bool(env_info(infos, "irreproducible", i))  # non-skilled cannot make it
+            ep_shortcut[k][i] |= bool(env_info(infos, "shortcut", i))
+            before, after = cell_of(*pos[k][i]), cell_of(x, y)
+            maps.visits[k][after] += 1
+            b["cells"][t, i] = before  # where V(s_t) and A_t go on Figs. 3.1b and 3.17
+            if counts is not None:
+                key = count_key(before, int(action[i]), after, args.curiosity_input == "state-action")
+                b["r_int"][t, i] = counts.step(k, i, key, irreproducible=irreproducible and k == 0,
+                                               done=bool(done[i]))
+            ep_len[k][i] += 1
+            if done[i]:
+                trackers[k].add(bool(term[i]), bool(ep_shortcut[k][i]), int(ep_len[k][i]),
+                                global_step + t * N)
+                ep_len[k][i], ep_shortcut[k][i] = 0, False
+                if trunc[i]:
+                    b["final_obs"][(t, i)] = infos["final_obs"][i]
+                pos[k][i] = (infos["x"][i], infos["y"][i])  # the new episode's start
+            else:
+                pos[k][i] = (x, y)
+        real_next = np.array([infos["final_obs"][i] if done[i] else next_obs[i] for i in range(N)],
+                             np.float32)
+        b["frames"][t] = real_next[:, -1:]  # RND's input: the newest frame of s' (blank at the goal)
+        b["r_ext"][t], b["term"][t], b["end"][t] = reward, term, done
+        starts[k] = done
+        obs[k] = next_obs
 
     while not done_training() and not stop_flag.stop:
         update += 1
@@ -584,8 +603,10 @@ def train(args):  # args arrive resolved (resolve_args): the preset and the setu
             })
             buf[k]["lstm0"] = lstm_state[k]
 
-        # Rollout: both agents step their own games -------------------------------------------
+        # Rollout: both agents step their own games. Speed only: an agent's games step in a thread while
+        # the other agent acts (GameThread), and each step is recorded one turn later (the same order)
         tick = time.perf_counter()
+        last = None  # the step in flight: (t, k, action, stepping)
         for t in range(T):
             for k in range(2):
                 b = buf[k]
@@ -595,36 +616,12 @@ def train(args):  # args arrive resolved (resolve_args): the preset and the setu
                     action = dist.sample()
                 b["act"][t], b["logp"][t] = action.numpy(), dist.log_prob(action).numpy()
                 b["probs"][t] = dist.probs.numpy()
-                next_obs, reward, term, trunc, infos = envs[k].step(action.numpy())
-                done = term | trunc
-                for i in range(N):  # env_info: this step's info (final_info where the game ended)
-                    x, y = float(env_info(infos, "x", i)), float(env_info(infos, "y", i))
-                    irreproducible = bool(env_info(infos, "irreproducible", i))  # non-skilled cannot make it
-                    ep_shortcut[k][i] |= bool(env_info(infos, "shortcut", i))
-                    before, after = cell_of(*pos[k][i]), cell_of(x, y)
-                    maps.visits[k][after] += 1
-                    b["cells"][t, i] = before  # where V(s_t) and A_t go on Figs. 3.1b and 3.17
-                    if counts is not None:
-                        key = count_key(before, int(action[i]), after, args.curiosity_input == "state-action")
-                        b["r_int"][t, i] = counts.step(k, i, key, irreproducible=irreproducible and k == 0,
-                                                       done=bool(done[i]))
-                    ep_len[k][i] += 1
-                    if done[i]:
-                        trackers[k].add(bool(term[i]), bool(ep_shortcut[k][i]), int(ep_len[k][i]),
-                                        global_step)
-                        ep_len[k][i], ep_shortcut[k][i] = 0, False
-                        if trunc[i]:
-                            b["final_obs"][(t, i)] = infos["final_obs"][i]
-                        pos[k][i] = (infos["x"][i], infos["y"][i])  # the new episode's start
-                    else:
-                        pos[k][i] = (x, y)
-                real_next = np.array([infos["final_obs"][i] if done[i] else next_obs[i] for i in range(N)],
-                                     np.float32)
-                b["frames"][t] = real_next[:, -1:]  # RND's input: the newest frame of s' (blank at the goal)
-                b["r_ext"][t], b["term"][t], b["end"][t] = reward, term, done
-                starts[k] = done
-                obs[k] = next_obs
-            global_step += N
+                stepping = games.step(envs[k], action.numpy())
+                if last is not None:
+                    record(*last)
+                last = (t, k, action, stepping)
+        record(*last)
+        global_step += T * N
 
         # Intrinsic rewards (Eq. 3.6), values (Eq. 3.3) and advantages (Eq. 3.2) ----------------
         clock["rollout"] += time.perf_counter() - tick
@@ -853,6 +850,22 @@ def make_agent_envs(args, wad, skilled, run_dir=None):
     fns = [make_env(wad, args.setup, skilled, args.max_episode_steps, args.frame_skip,
                     video_dir if i == 0 else None) for i in range(args.num_envs_per_agent)]
     return gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+
+
+class GameThread:
+    """Speed only: step(envs, action) starts an agent's step of its games in a second thread and
+    returns a function that waits for its (obs, reward, terminated, truncated, infos); off, it steps
+    them at once. Each game step waits for a handoff to the game's process; beside the other agent's
+    forward pass and bookkeeping, those waits run on the other core (docs/results.md)."""
+
+    def __init__(self, on):
+        self.pool = ThreadPoolExecutor(1) if on else None
+
+    def step(self, envs, action):
+        if self.pool is None:
+            result = envs.step(action)
+            return lambda: result
+        return self.pool.submit(envs.step, action).result
 
 
 def env_info(infos, key, i):
@@ -1116,7 +1129,7 @@ RUN_OPTIONS = (  # what a --resume may change
     "total_episodes", "total_timesteps", "resume", "run_name", "exp_name", "save_model",
     "checkpoint_interval", "progress_interval", "map_interval", "capture_video", "save_images", "track",
     "wandb_project_name", "wandb_entity", "torch_threads", "map_dir", "critic_thread",
-    "bf16")  # bf16: AMX or not
+    "game_thread", "bf16")  # bf16: AMX or not
 
 
 def resolve_args(args):
@@ -1453,14 +1466,20 @@ def open_run(args):
     return run_dir
 
 
+RND_STATE = ("models", "optimizers", "norms")
+
+
 def checkpoint_state(args, update, global_step, saved):
     """Everything a resumed run needs; the episodes in flight are not saved (they restart)."""
     counts, rnd = saved["counts"], saved["rnd"]
-    lists = ("actors", "actor_optimizers", "critics", "critic_optimizers", "int_norm", "trackers")
+    lists = ("actors", "actor_optimizers", "critics", "critic_optimizers", "trackers")
     return {"args": vars(args), "update": update, "global_step": global_step,
             **{name: [x.state_dict() for x in saved[name]] for name in lists},
+            "int_norm": [{"G": n.G, "rms": n.rms.state_dict()} for n in saved["int_norm"]],
             "counts": settled_views(counts) if counts is not None else None,
-            "rnd": rnd.state_dict() if rnd is not None else None, "maps": saved["maps"].state_dict(),
+            "rnd": None if rnd is None else {  # RNDCuriosity's predictors, optimizers, input statistics
+                name: [x.state_dict() for x in getattr(rnd, name)] for name in RND_STATE},
+            "maps": saved["maps"].state_dict(),
             "rng": {"python": random.getstate(), "numpy": np.random.get_state(),
                     "torch": torch.get_rng_state()}}
 
@@ -1477,13 +1496,18 @@ def settled_views(counts):
 
 def restore(ckpt, saved):
     """Loads a checkpoint_state into the run's objects and the RNGs; returns (global_step, update)."""
-    for name in ("actors", "critics", "actor_optimizers", "critic_optimizers", "int_norm", "trackers"):
+    for name in ("actors", "critics", "actor_optimizers", "critic_optimizers", "trackers"):
         for x, state in zip(saved[name], ckpt[name]):
             x.load_state_dict(state)
+    for norm, state in zip(saved["int_norm"], ckpt["int_norm"]):  # in place: a centralized rms is shared
+        norm.G = state["G"]
+        norm.rms.load_state_dict(state["rms"])
     if saved["counts"] is not None:
         saved["counts"].views = ckpt["counts"]
     if saved["rnd"] is not None:
-        saved["rnd"].load_state_dict(ckpt["rnd"])
+        for name in RND_STATE:
+            for x, state in zip(getattr(saved["rnd"], name), ckpt["rnd"][name]):
+                x.load_state_dict(state)
     saved["maps"].load_state_dict(ckpt["maps"])
     random.setstate(ckpt["rng"]["python"])
     np.random.set_state(ckpt["rng"]["numpy"])

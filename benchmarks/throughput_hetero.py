@@ -7,16 +7,19 @@ Measures, in total agent steps/s (both agents together):
 - raw: both agents' games as the script builds them (Setup 3 defaults: 3 games each, frame
   skip 4, 42x42 frames, 4 stacked), random actions, no learning;
 - train: the script with its Setup 3 defaults, with --no-critic-thread (the critic learns after
-  the actors, in the training thread) and with --bf16, as a subprocess (its summary.json: SPS and
+  the actors, in the training thread), --no-game-thread (the games step in the training thread)
+  and with --bf16, as a subprocess (its summary.json: SPS and
   how the wall time splits between the rollout and the learning);
-- train beside a busy process: the defaults and --no-critic-thread while one single-threaded
-  Python loop spins on this machine (a shared machine; the issue asks for at least 45% of the
-  idle figure);
+- train beside a busy process: the defaults, --no-critic-thread and --no-game-thread while one
+  single-threaded Python loop spins on this machine (a shared machine; the issue asks for at least
+  45% of the idle figure);
+- train on one CPU: the defaults and --no-game-thread with the run (and so its games) on CPU 0
+  only, as a one-CPU cluster task;
 - PPO update alone: both agents' actor_update and critic_update on random rollouts, timed: what
   this implementation's update costs per agent step (float32 with and without the critic's
   thread, and --bf16).
-It prints the ratios training / raw stepping, shared / idle and with / without the critic's
-thread. (An earlier version printed a "bound" for any implementation from the float32 matmul
+It prints the ratios training / raw stepping, shared / idle, with / without the critic's and the
+games' threads, and one CPU / idle. (An earlier version printed a "bound" for any implementation from the float32 matmul
 peak; bf16 on AMX and the games' idle handoffs made it wrong, so it is gone.) Repeats alternate
 between the measurements and medians are printed. The first seconds of a training run (building the maps, starting 6 games) count
 too, as they do for a user. Run it on an idle machine.
@@ -112,21 +115,25 @@ def update_sps(bf16, repeats=5, critic_thread=True):
 BUSY = "while True:\n    pass\n"  # one single-threaded Python loop: another user's job
 
 
-def train(steps, map_dir, extra=(), busy=False):
-    spinner = subprocess.Popen([sys.executable, "-c", BUSY]) if busy else None
+def train(steps, map_dir, extra=(), where="idle"):
+    """One training run's (SPS, share of learning); where: idle, busy (beside the busy loop) or
+    one-cpu (the run and its games on CPU 0 only, as a one-CPU cluster task)."""
+    spinner = subprocess.Popen([sys.executable, "-c", BUSY]) if where == "busy" else None
     try:
-        return _train(steps, map_dir, extra)
+        return _train(steps, map_dir, extra, one_cpu=where == "one-cpu")
     finally:
         if spinner is not None:
             spinner.kill()
             spinner.wait()
 
 
-def _train(steps, map_dir, extra):
+def _train(steps, map_dir, extra, one_cpu=False):
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [sys.executable, os.path.join(ROOT, f"{SCRIPT}.py"), "--total-timesteps", str(steps), "--run-name", "bench",
                "--progress-interval", "1e9", "--no-save-images", "--map-dir", map_dir, *extra]
-        subprocess.run(cmd, cwd=tmp, check=True, stdout=subprocess.DEVNULL, env={**os.environ, "WANDB_MODE": "offline"})
+        pin = (lambda: os.sched_setaffinity(0, {0})) if one_cpu else None
+        subprocess.run(cmd, cwd=tmp, check=True, stdout=subprocess.DEVNULL, env={**os.environ, "WANDB_MODE": "offline"},
+                       preexec_fn=pin)
         with open(os.path.join(tmp, "runs", "bench", "summary.json")) as f:
             s = json.load(f)
     return s["SPS"], s["wall_time_learn_s"] / s["wall_time_s"]
@@ -144,22 +151,24 @@ def main():
         a.steps, a.raw_steps, a.repeats = 50, 100, 1  # 50: one rollout, one update
     if a.steps <= 0 or a.raw_steps <= 0 or a.repeats <= 0:
         p.error("--steps, --raw-steps and --repeats must be positive")
-    rows = {"raw (random actions)": [], "train (defaults)": [], "train --no-critic-thread": [], "train --bf16": [],
-            "train (defaults), one busy process beside it": [],
-            "train --no-critic-thread, one busy process beside it": [],
+    trains = (("train (defaults)", (), "idle"), ("train --no-critic-thread", ("--no-critic-thread",), "idle"),
+              ("train --no-game-thread", ("--no-game-thread",), "idle"), ("train --bf16", ("--bf16",), "idle"),
+              ("train (defaults), one busy process beside it", (), "busy"),
+              ("train --no-critic-thread, one busy process beside it", ("--no-critic-thread",), "busy"),
+              ("train --no-game-thread, one busy process beside it", ("--no-game-thread",), "busy"),
+              ("train (defaults), one CPU", (), "one-cpu"),
+              ("train --no-game-thread, one CPU", ("--no-game-thread",), "one-cpu"))
+    rows = {"raw (random actions)": [], **{name: [] for name, _, _ in trains},
             "PPO update alone": [], "PPO update alone, --no-critic-thread": [], "PPO update alone, --bf16": []}
     learn_frac = {name: [] for name in rows if name.startswith("train")}
-    trains = (("train (defaults)", (), False), ("train --no-critic-thread", ("--no-critic-thread",), False),
-              ("train --bf16", ("--bf16",), False), ("train (defaults), one busy process beside it", (), True),
-              ("train --no-critic-thread, one busy process beside it", ("--no-critic-thread",), True))
     with tempfile.TemporaryDirectory() as map_dir:
         for _ in range(a.repeats):
             rows["raw (random actions)"].append(raw_sps(a.raw_steps, map_dir))
             rows["PPO update alone"].append(update_sps(False, 1 if a.quick else 5))
             rows["PPO update alone, --no-critic-thread"].append(update_sps(False, 1 if a.quick else 5, False))
             rows["PPO update alone, --bf16"].append(update_sps(True, 1 if a.quick else 5))
-            for name, extra, busy in trains:
-                sps, frac = train(a.steps, map_dir, extra, busy)
+            for name, extra, where in trains:
+                sps, frac = train(a.steps, map_dir, extra, where)
                 rows[name].append(sps)
                 learn_frac[name].append(frac)
     medians = {name: statistics.median(v) for name, v in rows.items()}
@@ -171,7 +180,9 @@ def main():
         print(f"| {name} | {m:,.0f} | {frac} |")
     ratios = {"train / raw": medians["train (defaults)"] / medians["raw (random actions)"],
               "shared / idle": medians["train (defaults), one busy process beside it"] / medians["train (defaults)"],
-              "critic thread / none": medians["train (defaults)"] / medians["train --no-critic-thread"]}
+              "critic thread / none": medians["train (defaults)"] / medians["train --no-critic-thread"],
+              "game thread / none": medians["train (defaults)"] / medians["train --no-game-thread"],
+              "one CPU / idle": medians["train (defaults), one CPU"] / medians["train (defaults)"]}
     print("ratios: " + ", ".join(f"{k} {v:.2f}" for k, v in ratios.items()))
     if a.json:
         with open(a.json, "w") as f:

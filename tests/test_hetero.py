@@ -671,6 +671,40 @@ def test_the_critic_learns_in_a_second_thread_to_the_same_numbers(config, tmp_pa
     assert {"skilled/value_loss", "non_skilled/value_loss", "skilled/policy_loss"} <= rows["default"][-1].keys()
 
 
+@pytest.mark.parametrize("config", ["CC_CC_sh_action_filter", "IC_IC"])
+def test_the_games_step_in_a_second_thread_to_the_same_numbers(config, tmp_path, monkeypatch):
+    # by default an agent's games step in a thread while the other agent acts, and each step is
+    # recorded one turn later: the same steps, counts (shared ones too) and episode ends in the same
+    # order, so the same metrics. Games of 5 steps end inside the run (truncations, their bootstraps)
+    import threading
+    monkeypatch.chdir(tmp_path)
+    real_step, real_add, where, ends = ph.MyWayHome.step, ph.AgentTracker.add, [], []
+
+    def step(self, action):
+        where.append(threading.current_thread() is threading.main_thread())
+        return real_step(self, action)
+
+    def add(self, success, through_shortcut, length, global_step=0):
+        ends.append((success, length, global_step))
+        return real_add(self, success, through_shortcut, length, global_step)
+
+    monkeypatch.setattr(ph.MyWayHome, "step", step)
+    monkeypatch.setattr(ph.AgentTracker, "add", add)
+    rows = {}
+    for name, flags in (("default", []), ("off", ["--no-game-thread"])):
+        where.clear(), ends.clear()
+        run_main(ph, TINY + ["--config", config, "--map-dir", str(tmp_path / "maps"), "--run-name", name,
+                             "--max-episode-steps", "5"] + flags)
+        text = (tmp_path / "runs" / name / "metrics.jsonl").read_text().splitlines()
+        rows[name] = [{k: v for k, v in json.loads(line).items() if k != "charts/SPS"} for line in text]
+        assert len(where) == 2 * 32 and set(where) == {name == "off"}  # 32 steps per agent
+        # each game of each agent ends at its 5th, 10th and 15th step: t = 4 of the first rollout
+        # (global step 4 * 2), t = 1 and 6 of the second (16 + 2, 16 + 12)
+        assert ends == [(False, 5, 8)] * 4 + [(False, 5, 18)] * 4 + [(False, 5, 28)] * 4
+    assert json.dumps(rows["default"]) == json.dumps(rows["off"])  # to the bit (NaN too)
+    assert rows["default"][-1]["skilled/intrinsic_reward_raw"] > 0
+
+
 @pytest.mark.parametrize("clip_coef", [0.2, 0.6])
 def test_ppo_clip_coef_by_hand(clip_coef):
     # ratio 1.5 for every sample: with clip 0.2 the surrogate takes 1.2 A where A > 0 and 1.5 A where
@@ -960,3 +994,25 @@ def test_a_checkpoint_hands_the_tree_filters_held_back_steps_to_the_non_skilled_
     views = ph.checkpoint_state(args, 1, 3, saved)["counts"]
     assert all(views[1][key] == 1 for key in keys) and all(views[0][key] == 1 for key in keys)
     assert all(c.views[1][key] == 0 for key in keys) and len(c.pending[0]) == 3
+
+
+@pytest.mark.parametrize("user_value", [None, "2"])
+def test_the_script_holds_numpys_blas_to_one_thread_unless_told_otherwise(user_value, tmp_path):
+    # the frame resize (numpy) runs in the games' thread beside the training thread: OpenBLAS's
+    # second thread would spin on the core the games need. Set before numpy loads, so it takes
+    import glob
+    import os
+    import subprocess
+    import sys
+    libs = glob.glob(os.path.join(os.path.dirname(np.__file__) + ".libs", "libscipy_openblas64_*.so"))
+    if not libs:
+        pytest.skip("numpy is not built with its bundled OpenBLAS here")
+    env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
+    if user_value:
+        env["OPENBLAS_NUM_THREADS"] = user_value
+    code = ("import ctypes, ppo_hetero_centralized; "
+            f"print(ctypes.CDLL({libs[0]!r}).scipy_openblas_get_num_threads64_())")
+    out = subprocess.run([sys.executable, "-c", code], cwd=os.path.dirname(os.path.dirname(__file__)), env=env,
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split()[-1] == (user_value or "1")
