@@ -43,8 +43,8 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Literal, Optional
 
-# before numpy loads: one BLAS thread for the frame resize, which runs beside the training thread
-# (GameThread); a second one spins on the core the games need (docs/results.md)
+# run as a script, numpy is not loaded yet: one BLAS thread for the frame resize, which runs beside
+# the training thread (GameThread); a second one spins on the core the games need (docs/results.md)
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import gymnasium as gym
@@ -108,7 +108,7 @@ class Args:
     exp_name: str = os.path.basename(__file__)[: -len(".py")]  # the experiment's name (part of the run name)
     run_name: Optional[str] = None  # folder under runs/; default setup{S}_{spawn}__{config}__{seed}__{time}
     seed: int = 1  # seed of python, numpy, torch and the games (game i of agent k: seed + 10000 (k N + i))
-    torch_threads: int = 1  # 1 holds up on a shared machine (docs); the critic's thread uses a second core
+    torch_threads: int = 1  # 1 holds up on a shared machine (docs); the critic's, games' threads use core 2
     bf16: bool = False  # conv trunks in bfloat16 autocast (faster on CPUs with AMX)
     critic_thread: bool = True  # the critic learns in a second thread beside the actors (same numbers)
     game_thread: bool = True  # an agent's games step in a thread while the other agent acts (same numbers)
@@ -557,9 +557,9 @@ def train(args):  # args arrive resolved (resolve_args): the preset and the setu
         steps_done = args.total_timesteps is not None and global_step >= args.total_timesteps
         return min(t.episodes for t in trackers) >= args.total_episodes or steps_done
 
-    def record(t, k, action, stepping):  # agent k's step t: its rewards, counts and episode ends
+    def record(t, k, action, wait_step):  # waits for agent k's step t, records rewards, counts, ends
         b = buf[k]
-        next_obs, reward, term, trunc, infos = stepping()
+        next_obs, reward, term, trunc, infos = wait_step()
         done = term | trunc
         for i in range(N):  # env_info: this step's info (final_info where the game ended)
             x, y = float(env_info(infos, "x", i)), float(env_info(infos, "y", i))
@@ -604,9 +604,9 @@ def train(args):  # args arrive resolved (resolve_args): the preset and the setu
             buf[k]["lstm0"] = lstm_state[k]
 
         # Rollout: both agents step their own games. Speed only: an agent's games step in a thread while
-        # the other agent acts (GameThread), and each step is recorded one turn later (the same order)
+        # the other agent's action is drawn (GameThread); then its step is recorded, in the old order
         tick = time.perf_counter()
-        last = None  # the step in flight: (t, k, action, stepping)
+        last = None  # the step started last, not yet recorded: (t, k, action, wait_step)
         for t in range(T):
             for k in range(2):
                 b = buf[k]
@@ -616,10 +616,10 @@ def train(args):  # args arrive resolved (resolve_args): the preset and the setu
                     action = dist.sample()
                 b["act"][t], b["logp"][t] = action.numpy(), dist.log_prob(action).numpy()
                 b["probs"][t] = dist.probs.numpy()
-                stepping = games.step(envs[k], action.numpy())
+                wait_step = games.step(envs[k], action.numpy())
                 if last is not None:
                     record(*last)
-                last = (t, k, action, stepping)
+                last = (t, k, action, wait_step)
         record(*last)
         global_step += T * N
 
@@ -855,8 +855,8 @@ def make_agent_envs(args, wad, skilled, run_dir=None):
 class GameThread:
     """Speed only: step(envs, action) starts an agent's step of its games in a second thread and
     returns a function that waits for its (obs, reward, terminated, truncated, infos); off, it steps
-    them at once. Each game step waits for a handoff to the game's process; beside the other agent's
-    forward pass and bookkeeping, those waits run on the other core (docs/results.md)."""
+    them at once. While this thread waits for the games' processes, the training thread draws the
+    other agent's action and records its last step (docs/results.md)."""
 
     def __init__(self, on):
         self.pool = ThreadPoolExecutor(1) if on else None
