@@ -99,8 +99,8 @@ def row(run_dir):
     for agent in AGENTS:
         steps = summary[agent]["steps_to_goal"] if finished else last.get(f"{agent}/steps_to_goal")
         cells.append(f"{steps:.1f}" if steps is not None and steps == steps else "-")
-    name = thesis_name(config) + ("" if finished else " (running)")
-    return thesis_name(config), name, cells, rows
+    label = thesis_name(config) + (" --bf16" if config.get("bf16") else "")  # a float32 row otherwise
+    return thesis_name(config), label + ("" if finished else " (running)"), cells, rows
 
 
 def curves(runs, out):
@@ -147,7 +147,7 @@ def main(argv=None):
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
         if config in THESIS:
             lines.append(f"| {config}, thesis | " + " | ".join(THESIS[config]) + " |")
-        drawn.append((config, rows))
+        drawn.append((name.removesuffix(" (running)"), rows))
     print("\n".join(lines))
     if a.out:
         curves(drawn, a.out)

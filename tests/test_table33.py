@@ -92,6 +92,19 @@ def test_run_names_keep_a_curiosity_off_after_0_suffix():
     assert table33.thesis_name({"config": "IC_IC", "num_envs_per_agent": None}) == "IC_IC_3r"
 
 
+def test_a_bf16_run_is_named_so_beside_the_thesis_row_of_its_configuration(tmp_path, monkeypatch):
+    rows = [r(150, 0.5, 0.1, 130, 0.6)]
+    runs = [run(tmp_path, "a", "CC_CC_sh_action_filter", rows),
+            run(tmp_path, "b", "CC_CC_sh_action_filter", rows, bf16=True)]
+    drawn = []
+    monkeypatch.setattr(table33, "curves", lambda runs, out: drawn.extend(name for name, _ in runs))
+    lines = table33.main(runs + ["--out", str(tmp_path / "c.png")])
+    assert [line.split(" | ")[0] for line in lines[2:]] == [
+        "| CC_CC_sh_action_filter (running)", "| CC_CC_sh_action_filter, thesis",
+        "| CC_CC_sh_action_filter --bf16 (running)", "| CC_CC_sh_action_filter, thesis"]
+    assert drawn == ["CC_CC_sh_action_filter", "CC_CC_sh_action_filter --bf16"]
+
+
 def test_a_run_folder_without_metrics_is_a_clean_error_naming_it(tmp_path):
     """A run just started (config.json, no metrics.jsonl yet) is named in the error, not a traceback."""
     d = tmp_path / "fresh"
