@@ -236,6 +236,12 @@ def test_hetero_restore_loads_everything_its_checkpoint_holds(extra, tmp_path, m
         again = ph.checkpoint_state(types.SimpleNamespace(**ckpt["args"]), ckpt["update"], ckpt["global_step"], saved)
         # everything train hands over is in the checkpoint (so the round trip below covers it all)
         assert set(again) == set(saved) | {"args", "update", "global_step", "rng"}
+        # and inside them: every list of state RND keeps (its predictors, optimisers, input statistics),
+        # and the return normaliser's state (gamma comes from the options)
+        if saved["rnd"] is not None:
+            lists = {name for name, v in vars(saved["rnd"]).items() if isinstance(v, list)}
+            assert set(again["rnd"]) == lists == {"models", "optimizers", "norms"}
+        assert all(set(s) == set(vars(n)) - {"gamma"} for s, n in zip(again["int_norm"], saved["int_norm"]))
         checked.append(same_state(ph._from_safe(ph._to_safe(again)), ckpt))
         return out
 
